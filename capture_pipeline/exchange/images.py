@@ -1,0 +1,229 @@
+"""Image files: PNG (8/16-bit), JPEG (8-bit) and OpenEXR (half/float RGB(A)).
+
+Arrays are ``(H, W, C)`` with C in {1, 3, 4} (a ``(H, W)`` array is one channel), row 0
+at the top, channels in standard RGB(A) order (OpenCV's BGR order is handled here and
+never leaks out).  PNG/JPEG hold ``uint8``/``uint16`` values; EXR holds linear float
+values, read back as ``float32``.  EXR files are written tiled 64x64 with ZIP
+compression and without a ``DateTime`` attribute, so equal arrays give equal bytes.
+
+sRGB transfer functions follow IEC 61966-2-1:1999 (the piecewise curve with the linear
+toe below 0.0031308 / 0.04045).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+
+PathLike = str | os.PathLike
+
+_EXTS = (".png", ".jpg", ".jpeg", ".exr")
+
+
+# ---------------------------------------------------------------- sRGB (IEC 61966-2-1)
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    """Linear values in [0, 1] -> sRGB-encoded values in [0, 1] (float32; clipped)."""
+    x = np.clip(np.asarray(linear, dtype=np.float32), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x,
+                    1.055 * np.power(x, 1.0 / 2.4, dtype=np.float32) - 0.055).astype(np.float32)
+
+
+def srgb_decode(encoded: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] -> linear values (float32)."""
+    x = np.asarray(encoded, dtype=np.float32)
+    return np.where(x <= 0.04045, x / 12.92,
+                    np.power((np.maximum(x, 0.04045) + 0.055) / 1.055, 2.4,
+                             dtype=np.float32)).astype(np.float32)
+
+
+def srgb_decode_lut(bits: int = 8) -> np.ndarray:
+    """Look-up table code value -> linear float32 for ``bits``-bit sRGB images."""
+    n = 1 << bits
+    return srgb_decode(np.arange(n, dtype=np.float32) / (n - 1))
+
+
+def to_srgb8(linear: np.ndarray) -> np.ndarray:
+    """Linear float image -> 8-bit sRGB (rounded to nearest)."""
+    return np.rint(srgb_encode(linear) * 255.0).astype(np.uint8)
+
+
+# ---------------------------------------------------------------- channel order
+
+def _to_cv(arr: np.ndarray) -> np.ndarray:
+    if arr.ndim == 2 or arr.shape[2] == 1:
+        return arr
+    if arr.shape[2] == 3:
+        return np.ascontiguousarray(arr[:, :, ::-1])
+    if arr.shape[2] == 4:
+        return np.ascontiguousarray(arr[:, :, [2, 1, 0, 3]])
+    raise ValueError(f"image: expected 1, 3 or 4 channels, got {arr.shape[2]}")
+
+
+_from_cv = _to_cv  # the swap is its own inverse
+
+
+def _check_image(arr: np.ndarray, what: str) -> np.ndarray:
+    arr = np.asarray(arr)
+    if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] not in (1, 3, 4)):
+        raise ValueError(f"{what}: expected (H, W) or (H, W, 1|3|4) array, got {arr.shape}")
+    return arr
+
+
+# ---------------------------------------------------------------- PNG / JPEG
+
+def encode_png(arr: np.ndarray, compression: int = 3) -> bytes:
+    """``uint8`` or ``uint16`` RGB(A)/grey array -> PNG bytes (deterministic, no metadata)."""
+    arr = _check_image(arr, "encode_png")
+    if arr.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"encode_png: expected uint8 or uint16, got {arr.dtype}")
+    ok, buf = cv2.imencode(".png", _to_cv(arr), [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
+    if not ok:
+        raise ValueError("encode_png: OpenCV failed to encode")
+    return buf.tobytes()
+
+
+def encode_jpeg(arr: np.ndarray, quality: int = 95) -> bytes:
+    """``uint8`` RGB/grey array -> JPEG bytes."""
+    arr = _check_image(arr, "encode_jpeg")
+    if arr.dtype != np.uint8:
+        raise ValueError(f"encode_jpeg: expected uint8, got {arr.dtype}")
+    ok, buf = cv2.imencode(".jpg", _to_cv(arr), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError("encode_jpeg: OpenCV failed to encode")
+    return buf.tobytes()
+
+
+def write_png(path: PathLike, arr: np.ndarray, compression: int = 3) -> bytes:
+    """Write a PNG file; returns the bytes written."""
+    data = encode_png(arr, compression)
+    Path(path).write_bytes(data)
+    return data
+
+
+def write_jpeg(path: PathLike, arr: np.ndarray, quality: int = 95) -> bytes:
+    """Write a JPEG file; returns the bytes written."""
+    data = encode_jpeg(arr, quality)
+    Path(path).write_bytes(data)
+    return data
+
+
+# ---------------------------------------------------------------- EXR
+
+def write_exr(path: PathLike | None, arr: np.ndarray, pixel_type: str = "half") -> bytes:
+    """Write a float RGB(A)/grey array as a tiled (64x64) ZIP-compressed EXR.
+
+    ``pixel_type`` is ``"half"`` or ``"float"``.  With ``path=None`` nothing is kept on
+    disk (OpenImageIO needs a file, so a temporary one is used); the bytes are returned
+    either way.
+    """
+    import OpenImageIO as oiio
+
+    arr = _check_image(arr, "write_exr")
+    if pixel_type not in ("half", "float"):
+        raise ValueError(f"write_exr: pixel_type must be 'half' or 'float', got {pixel_type!r}")
+    a = np.ascontiguousarray(arr, dtype=np.float32)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    h, w, c = a.shape
+    if path is None:
+        fd, tmp = tempfile.mkstemp(suffix=".exr")
+        os.close(fd)
+        target = tmp
+    else:
+        tmp = None
+        target = os.fspath(path)
+    try:
+        spec = oiio.ImageSpec(w, h, c, pixel_type)
+        spec.attribute("compression", "zip")
+        spec.tile_width = spec.tile_height = 64
+        spec.attribute("DateTime", "")  # an empty value removes it: no timestamp in the file
+        if c == 4:
+            spec.channelnames = ("R", "G", "B", "A")
+        elif c == 1:
+            spec.channelnames = ("Y",)
+        out = oiio.ImageOutput.create(target)
+        if out is None or not out.open(target, spec):
+            raise ValueError(f"write_exr: cannot open {target} for writing: {oiio.geterror()}")
+        ok = out.write_image(a)
+        out.close()
+        if not ok:
+            raise ValueError(f"write_exr: writing {target} failed: {oiio.geterror()}")
+        return Path(target).read_bytes()
+    finally:
+        if tmp is not None:
+            os.unlink(tmp)
+
+
+def read_exr(path: PathLike) -> np.ndarray:
+    """Read an EXR file -> ``(H, W, C)`` float32 (C as stored)."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(os.fspath(path))
+    if inp is None:
+        raise InputError(f"{path}: not a readable EXR file ({oiio.geterror()})")
+    try:
+        arr = inp.read_image("float")
+    finally:
+        inp.close()
+    if arr is None:
+        raise InputError(f"{path}: EXR pixel data could not be read")
+    arr = np.asarray(arr, dtype=np.float32)
+    if arr.ndim == 2:
+        arr = arr[:, :, None]
+    return arr
+
+
+# ---------------------------------------------------------------- generic
+
+def decode_image(data: bytes, ext: str, name: str = "<bytes>") -> np.ndarray:
+    """Decode image bytes of type ``ext`` (".png", ".jpg", ".jpeg", ".exr").
+
+    PNG/JPEG -> ``uint8``/``uint16`` RGB(A) or ``(H, W)`` grey; EXR -> ``float32`` ``(H, W, C)``.
+    ``name`` is only used in error messages.
+    """
+    ext = ext.lower() if ext.startswith(".") else "." + ext.lower()
+    if ext not in _EXTS:
+        raise InputError(f"{name}: unsupported image type {ext!r}, expected one of {_EXTS}")
+    if ext == ".exr":
+        fd, tmp = tempfile.mkstemp(suffix=".exr")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            return read_exr(tmp)
+        finally:
+            os.unlink(tmp)
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise InputError(f"{name}: not a decodable {ext} image")
+    return _from_cv(img)
+
+
+def read_image(path: PathLike) -> np.ndarray:
+    """Read a PNG/JPEG/EXR file (see :func:`decode_image` for what comes back)."""
+    p = Path(path)
+    if p.suffix.lower() == ".exr":
+        return read_exr(p)
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise InputError(f"{p}: cannot read image ({e.strerror})") from None
+    return decode_image(data, p.suffix, str(p))
+
+
+def write_image(path: PathLike, arr: np.ndarray) -> bytes:
+    """Write by extension: ``.png`` (uint8/uint16), ``.jpg`` (uint8), ``.exr`` (half)."""
+    ext = Path(path).suffix.lower()
+    if ext == ".png":
+        return write_png(path, arr)
+    if ext in (".jpg", ".jpeg"):
+        return write_jpeg(path, arr)
+    if ext == ".exr":
+        return write_exr(path, arr)
+    raise ValueError(f"{path}: unsupported image type {ext!r}")

@@ -1,0 +1,430 @@
+"""The content-addressed artifact store.
+
+Layout under the backend root (dvc-objects style)::
+
+    objects/ab/cdef...     blobs and artifact manifests, by BLAKE3 digest, read-only
+    actions/ab/cdef...     action cache: action key -> artifact id (the commit marker)
+    refs/<name>            human names (rig/<id>/calibrate, subject/<id>/<stage>) -> id
+    external/ab/cdef...    raw files referenced by hash, not copied: digest -> location
+    hashcache.sqlite       (path, inode, size, mtime_ns) -> digest of raw files
+    locks/                 per-action-key lock files (local disk)
+
+An artifact is a canonical JSON manifest (see :func:`build_manifest`); its id is the
+digest of the manifest bytes.  Write order makes a crash at any moment harmless: member
+blobs, then the manifest, then the action entry, then refs.  A manifest without an
+action entry is garbage for ``gc``; an action entry whose blobs are gone is a miss.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import io
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from ..errors import StoreError
+from ..hashing import HashCache, canonical_json, digest_bytes, digest_file
+from .backend import Backend, LocalBackend, open_backend
+
+MANIFEST_FORMAT = 1
+
+
+def _okey(digest: str) -> str:
+    return f"objects/{digest[:2]}/{digest[2:]}"
+
+
+def _akey(key: str) -> str:
+    return f"actions/{key[:2]}/{key[2:]}"
+
+
+def _xkey(digest: str) -> str:
+    return f"external/{digest[:2]}/{digest[2:]}"
+
+
+def _check_digest(d: str, what: str) -> str:
+    if len(d) != 64 or any(c not in "0123456789abcdef" for c in d):
+        raise StoreError(f"{what}: '{d}' is not a 64-hex-digit BLAKE3 digest")
+    return d
+
+
+@dataclass
+class VerifyReport:
+    checked: int = 0
+    missing: list[str] = None  # type: ignore[assignment]
+    corrupt: list[str] = None  # type: ignore[assignment]
+    changed_raw: list[str] = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        self.missing = self.missing or []
+        self.corrupt = self.corrupt or []
+        self.changed_raw = self.changed_raw or []
+
+    @property
+    def ok(self) -> bool:
+        return not (self.missing or self.corrupt or self.changed_raw)
+
+
+class Store:
+    """Blobs, manifests, the action cache and refs over one :class:`Backend`."""
+
+    def __init__(self, backend: Backend | str, hash_cache_path: str | None = None):
+        self.backend = open_backend(backend) if isinstance(backend, str) else backend
+        self.url = self.backend.url
+        local = isinstance(self.backend, LocalBackend)
+        if hash_cache_path is None:
+            hash_cache_path = (str(Path(self.backend.root) / "hashcache.sqlite") if local else
+                               str(Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+                                   / "capture-pipeline" / "hashcache.sqlite"))
+        self.hash_cache = HashCache(hash_cache_path)
+        self.is_local = local
+        if local:
+            Path(self.backend.root).mkdir(parents=True, exist_ok=True)
+
+    # ------------------------------------------------------------ blobs
+    def put_blob(self, data: bytes) -> str:
+        d = digest_bytes(data)
+        self.backend.create(_okey(d), data)
+        return d
+
+    def put_file(self, path: str | os.PathLike) -> tuple[str, int]:
+        d, size = digest_file(path)
+        self.backend.create_from_file(_okey(d), str(path))
+        return d, size
+
+    def has_object(self, digest: str) -> bool:
+        """True when the bytes are in ``objects/`` (not only an external raw file)."""
+        return self.backend.exists(_okey(digest))
+
+    def has_blob(self, digest: str, size: int | None = None) -> bool:
+        s = self.backend.size(_okey(digest))
+        if s is None:
+            x = self._external(digest)
+            if x is None:
+                return False
+            try:
+                s = os.path.getsize(x["path"])
+            except OSError:
+                return False
+        return size is None or s == size
+
+    def get_blob(self, digest: str) -> bytes:
+        _check_digest(digest, "blob")
+        key = _okey(digest)
+        try:
+            return self.backend.read(key)
+        except FileNotFoundError:
+            pass
+        x = self._external(digest)
+        if x is None:
+            raise StoreError(f"blob {digest[:12]} is missing from the store at {self.url}")
+        try:
+            data = Path(x["path"]).read_bytes()
+        except OSError:
+            raise StoreError(f"raw file {x['path']} (blob {digest[:12]}) is gone") from None
+        return data
+
+    def blob_path(self, digest: str) -> str | None:
+        """A local path holding the blob's bytes, when there is one (for memory-mapping)."""
+        p = self.backend.local_path(_okey(digest))
+        if p and os.path.exists(p):
+            return p
+        x = self._external(digest)
+        return x["path"] if x else None
+
+    # ------------------------------------------------------------ raw files
+    def register_external(self, path: str | os.PathLike) -> tuple[str, int]:
+        """Hash a raw file once (hash cache) and remember where its bytes are."""
+        p = os.path.abspath(path)
+        d, size = self.hash_cache.digest(p)
+        key = _xkey(d)
+        loc = {"path": p, "size": size}
+        cur = self._external(d)
+        if cur != loc:
+            self.backend.replace(key, canonical_json(loc))
+        return d, size
+
+    def _external(self, digest: str) -> dict | None:
+        try:
+            return json.loads(self.backend.read(_xkey(digest)))
+        except (FileNotFoundError, OSError):
+            return None
+
+    # ------------------------------------------------------------ manifests
+    def put_manifest(self, manifest: dict) -> str:
+        return self.put_blob(canonical_json(manifest))
+
+    def get_manifest(self, artifact_id: str) -> dict:
+        data = self.get_blob(_check_digest(artifact_id, "artifact id"))
+        try:
+            m = json.loads(data)
+        except ValueError:
+            raise StoreError(f"artifact {artifact_id[:12]} is not a manifest") from None
+        if not isinstance(m, dict) or "members" not in m:
+            raise StoreError(f"artifact {artifact_id[:12]} is not a manifest")
+        return m
+
+    def intact(self, artifact_id: str) -> bool:
+        """Manifest present and every member blob present with its recorded size."""
+        try:
+            m = self.get_manifest(artifact_id)
+        except StoreError:
+            return False
+        return all(self.has_blob(e["digest"], e.get("size")) for e in m["members"].values())
+
+    def view(self, artifact_id: str) -> "StoredArtifact":
+        return StoredArtifact(self, artifact_id)
+
+    # ------------------------------------------------------------ action cache
+    def lookup_action(self, key: str, check: bool = True) -> str | None:
+        try:
+            aid = self.backend.read(_akey(key)).decode().strip()
+        except (FileNotFoundError, OSError):
+            return None
+        if check and not self.intact(aid):
+            return None
+        return aid
+
+    def record_action(self, key: str, artifact_id: str) -> None:
+        self.backend.replace(_akey(key), artifact_id.encode())
+
+    def actions(self) -> Iterator[tuple[str, str]]:
+        for k in self.backend.list("actions"):
+            key = k.split("/", 1)[1].replace("/", "")
+            try:
+                yield key, self.backend.read(k).decode().strip()
+            except FileNotFoundError:
+                continue
+
+    @contextlib.contextmanager
+    def lock(self, key: str) -> Iterator[None]:
+        """Exclusive per-key lock (local stores): concurrent runs cooperate, not race."""
+        if not self.is_local:
+            yield
+            return
+        d = Path(self.backend.root) / "locks"
+        d.mkdir(exist_ok=True)
+        with open(d / f"{key[:32]}.lock", "a") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+    # ------------------------------------------------------------ refs
+    def set_ref(self, name: str, artifact_id: str) -> None:
+        self.backend.replace(f"refs/{_safe_ref(name)}", artifact_id.encode())
+
+    def get_ref(self, name: str) -> str | None:
+        try:
+            return self.backend.read(f"refs/{_safe_ref(name)}").decode().strip()
+        except (FileNotFoundError, OSError):
+            return None
+
+    def refs(self) -> dict[str, str]:
+        out = {}
+        for k in self.backend.list("refs"):
+            try:
+                out[k[len("refs/"):]] = self.backend.read(k).decode().strip()
+            except FileNotFoundError:
+                continue
+        return dict(sorted(out.items()))
+
+    def resolve(self, ref_or_id: str) -> str:
+        """A ref name, a full id or a unique id prefix (>= 6 hex digits) -> artifact id."""
+        aid = self.get_ref(ref_or_id) if not ref_or_id.startswith("/") else None
+        if aid:
+            return aid
+        s = ref_or_id.lower()
+        if len(s) == 64 and self.has_blob(s):
+            return s
+        if len(s) >= 6 and all(c in "0123456789abcdef" for c in s):
+            hits = [k.split("/", 1)[1].replace("/", "") for k in self.backend.list(f"objects/{s[:2]}")]
+            hits = [h for h in hits if h.startswith(s)]
+            if len(hits) == 1:
+                return hits[0]
+            if len(hits) > 1:
+                raise StoreError(f"'{ref_or_id}' is ambiguous: {len(hits)} objects start with it")
+        raise StoreError(f"no ref or artifact named '{ref_or_id}' in the store at {self.url}")
+
+    # ------------------------------------------------------------ maintenance
+    def verify(self, sample: int | None = None, seed: int = 0) -> VerifyReport:
+        """Re-hash blobs (all, or a seeded sample of ``sample``), check that every
+        action entry's artifact has all its members, and that referenced raw files are
+        unchanged.  The CLI's ``verify --repair`` deletes corrupt blobs so that the next
+        run recomputes what needed them."""
+        rep = VerifyReport()
+        keys = sorted(self.backend.list("objects"))
+        if sample is not None and sample < len(keys):
+            rng = np.random.default_rng(seed)
+            keys = [keys[i] for i in sorted(rng.choice(len(keys), size=sample, replace=False))]
+        for k in keys:
+            d = k.split("/", 1)[1].replace("/", "")
+            rep.checked += 1
+            try:
+                data = self.backend.read(k)
+            except FileNotFoundError:
+                rep.missing.append(d)
+                continue
+            if digest_bytes(data) != d:
+                rep.corrupt.append(d)
+        for _key, aid in self.actions():
+            try:
+                m = self.get_manifest(aid)
+            except StoreError:
+                rep.missing.append(aid)
+                continue
+            for name, e in m["members"].items():
+                if not self.has_blob(e["digest"]):
+                    rep.missing.append(e["digest"])
+                elif e.get("external"):
+                    x = self._external(e["digest"])
+                    if x and self.hash_cache.lookup(x["path"]) != e["digest"]:
+                        rep.changed_raw.append(x["path"])
+        rep.missing = sorted(set(rep.missing))
+        rep.changed_raw = sorted(set(rep.changed_raw))
+        return rep
+
+    def delete_blob(self, digest: str) -> None:
+        self.backend.delete(_okey(digest))
+
+    def live_set(self) -> set[str]:
+        """Digests reachable from refs and action entries (manifests, members, inputs)."""
+        live: set[str] = set()
+        stack = list(self.refs().values()) + [aid for _k, aid in self.actions()]
+        while stack:
+            aid = stack.pop()
+            if aid in live:
+                continue
+            live.add(aid)
+            try:
+                m = self.get_manifest(aid)
+            except StoreError:
+                continue
+            for e in m["members"].values():
+                live.add(e["digest"])
+        return live
+
+    def gc(self, dry_run: bool = True) -> dict:
+        """Mark from refs (and their action entries), sweep the rest.
+
+        Action entries whose artifact is not reachable from a ref are dropped too, so
+        that ``gc`` really frees what no name points at.
+        """
+        refs = set(self.refs().values())
+        live: set[str] = set()
+        stack = list(refs)
+        while stack:
+            aid = stack.pop()
+            if aid in live:
+                continue
+            live.add(aid)
+            try:
+                m = self.get_manifest(aid)
+            except StoreError:
+                continue
+            for e in m["members"].values():
+                live.add(e["digest"])
+            # keep what produced it (chunk artifacts, inputs) so reruns stay cache hits
+            stack.extend(m.get("provenance", {}).get("inputs", {}).values())
+            stack.extend(m.get("provenance", {}).get("chunks", []))
+        dead_objects, freed = [], 0
+        for k in self.backend.list("objects"):
+            d = k.split("/", 1)[1].replace("/", "")
+            if d not in live:
+                dead_objects.append(d)
+                freed += self.backend.size(k) or 0
+        dead_actions = [key for key, aid in self.actions() if aid not in live]
+        temps = list(self.backend.list_temp()) if isinstance(self.backend, LocalBackend) else []
+        if not dry_run:
+            for key in dead_actions:
+                self.backend.delete(_akey(key))
+            for d in dead_objects:
+                self.delete_blob(d)
+            for t in temps:
+                try:
+                    os.chmod(t, 0o644)
+                    t.unlink()
+                except FileNotFoundError:
+                    pass
+        return {"objects": len(dead_objects), "bytes": freed, "actions": len(dead_actions),
+                "temp_files": len(temps), "dry_run": dry_run}
+
+
+def _safe_ref(name: str) -> str:
+    parts = name.strip("/").split("/")
+    if not parts or any(p in ("", ".", "..") for p in parts):
+        raise StoreError(f"bad ref name '{name}'")
+    return "/".join(parts)
+
+
+class StoredArtifact:
+    """Read-only view of a stored artifact (implements ``stage.ArtifactView``)."""
+
+    def __init__(self, store: Store, artifact_id: str):
+        self.store = store
+        self.id = artifact_id
+        self.manifest = store.get_manifest(artifact_id)
+
+    @property
+    def attrs(self) -> dict:
+        return self.manifest.get("attrs", {})
+
+    @property
+    def schema(self) -> str:
+        return self.manifest.get("schema", "")
+
+    def members(self) -> list[str]:
+        return sorted(self.manifest["members"])
+
+    def entry(self, name: str) -> dict:
+        try:
+            return self.manifest["members"][name]
+        except KeyError:
+            raise StoreError(f"artifact {self.id[:12]} ({self.schema}) has no member '{name}'") from None
+
+    def bytes(self, name: str) -> bytes:
+        return self.store.get_blob(self.entry(name)["digest"])
+
+    def array(self, name: str) -> np.ndarray:
+        e = self.entry(name)
+        p = self.store.blob_path(e["digest"])
+        if p is not None and e.get("kind") == "array":
+            return np.load(p, mmap_mode="r", allow_pickle=False)
+        return np.load(io.BytesIO(self.bytes(name)), allow_pickle=False)
+
+    def json(self, name: str) -> Any:
+        return json.loads(self.bytes(name))
+
+    def blob(self, digest: str) -> bytes:
+        return self.store.get_blob(digest)
+
+
+def build_manifest(*, schema: str, schema_version: int, attrs: dict, members: dict,
+                   provenance: dict, qa: dict | None = None) -> dict:
+    """The canonical manifest dict (see docs/ARCHITECTURE.md, "Artifact manifest")."""
+    return {
+        "format": MANIFEST_FORMAT,
+        "schema": schema,
+        "schema_version": schema_version,
+        "attrs": attrs,
+        "members": dict(sorted(members.items())),
+        "provenance": provenance,
+        "qa": qa or {},
+    }
+
+
+_STORES: dict[str, Store] = {}
+
+
+def open_store(url: str) -> Store:
+    """A per-process cached :class:`Store` for ``url`` (used by executor workers)."""
+    st = _STORES.get(url)
+    if st is None:
+        st = _STORES[url] = Store(url)
+    return st

@@ -1,0 +1,180 @@
+"""Texel -> (triangle, barycentric) maps of a UV layout, with a gutter around islands.
+
+A :class:`TexelMap` describes an ``R x R`` texture in image-array order (row 0 at the top,
+the texel of flat index ``k`` is ``img.reshape(-1)[k]``; its UV centre follows
+:mod:`capture_pipeline.uv`).  It lists, compactly, only the texels that matter:
+
+* ``texel (N,) int32``  flat index of each listed texel;
+* ``tri (N,) int32``    the triangle (row of ``face_uvs`` / ``faces``) it lies on;
+* ``bary (N, 2) float32`` weights of that triangle's first two corners (third = 1 - sum);
+* ``inside (N,) bool``  True for texels whose centre lies in a UV triangle; False for
+  *gutter* texels (up to ``gutter`` texels outside an island), whose barycentrics are
+  extrapolated on the nearest island texel's triangle so that geometry continues
+  smoothly past the island edge;
+* ``src (N,) int32``    for gutter texels the compact index of the nearest inside texel
+  (itself for inside texels): colours are copied from there so that filtering a texture
+  near a seam never mixes in another island or the background.
+
+The map depends only on the UV layout (``uvs``, ``face_uvs``), the resolution and the
+gutter width; :func:`layout_digest` content-addresses it and :func:`get_texel_map` keeps
+an in-process memo so every frame and subject of a topology reuses one build.
+"""
+
+from __future__ import annotations
+
+import io
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import blake3
+import cv2
+import numpy as np
+
+from .raster import rasterize_ids
+from .uv import uv_to_pixel
+
+#: Bump when the map's contents change for the same inputs.
+MAP_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class TexelMap:
+    resolution: int
+    gutter: int
+    texel: np.ndarray
+    tri: np.ndarray
+    bary: np.ndarray
+    inside: np.ndarray
+    src: np.ndarray
+    digest: str = ""
+
+    @property
+    def n(self) -> int:
+        return int(self.texel.size)
+
+    def rows_cols(self) -> tuple[np.ndarray, np.ndarray]:
+        """Image-array row and column of every listed texel."""
+        return np.divmod(self.texel, self.resolution)
+
+    def scatter(self, values: np.ndarray, fill: float = 0.0, dtype=None) -> np.ndarray:
+        """Compact per-texel values ``(N, ...)`` -> dense ``(R, R, ...)`` image."""
+        values = np.asarray(values)
+        out = np.full((self.resolution * self.resolution,) + values.shape[1:], fill,
+                      dtype=dtype or values.dtype)
+        out[self.texel] = values
+        return out.reshape((self.resolution, self.resolution) + values.shape[1:])
+
+    def to_bytes(self) -> bytes:
+        """Serialise as an ``.npz`` (uncompressed; the arrays are incompressible)."""
+        buf = io.BytesIO()
+        np.savez(buf, resolution=np.int64(self.resolution), gutter=np.int64(self.gutter),
+                 texel=self.texel, tri=self.tri, bary=self.bary, inside=self.inside,
+                 src=self.src, digest=np.array(self.digest))
+        return buf.getvalue()
+
+    @staticmethod
+    def from_bytes(data: bytes) -> "TexelMap":
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            return TexelMap(int(z["resolution"]), int(z["gutter"]), z["texel"], z["tri"],
+                            z["bary"], z["inside"], z["src"], str(z["digest"]))
+
+
+def layout_digest(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int, gutter: int) -> str:
+    """BLAKE3 content address of a texel map: UV layout bytes + resolution + gutter."""
+    h = blake3.blake3()
+    h.update(f"texel_map/{MAP_VERSION}/{int(resolution)}/{int(gutter)}/".encode())
+    h.update(np.ascontiguousarray(uvs, dtype=np.float32).tobytes())
+    h.update(np.ascontiguousarray(face_uvs, dtype=np.int32).tobytes())
+    return h.hexdigest()
+
+
+def barycentric_of(points: np.ndarray, tri_xy: np.ndarray) -> np.ndarray:
+    """Barycentric weights ``(N, 2)`` (first two corners) of ``points (N, 2)`` in
+    triangles ``tri_xy (N, 3, 2)``; points outside give weights outside [0, 1]."""
+    a, b, c = tri_xy[:, 0], tri_xy[:, 1], tri_xy[:, 2]
+    det = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+    det = np.where(np.abs(det) < 1e-20, 1e-20, det)
+    dx = points[:, 0] - c[:, 0]
+    dy = points[:, 1] - c[:, 1]
+    l0 = ((b[:, 1] - c[:, 1]) * dx + (c[:, 0] - b[:, 0]) * dy) / det
+    l1 = ((c[:, 1] - a[:, 1]) * dx + (a[:, 0] - c[:, 0]) * dy) / det
+    return np.stack([l0, l1], axis=1)
+
+
+def build_texel_map(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int,
+                    gutter: int = 4) -> TexelMap:
+    """Rasterise the UV layout (``uvs (T, 2)`` in [0, 1]^2, ``face_uvs (F, 3)``) at
+    ``resolution`` and add a ``gutter``-texel band around every island."""
+    R = int(resolution)
+    uvs = np.asarray(uvs, dtype=np.float64)
+    face_uvs = np.asarray(face_uvs, dtype=np.int64)
+    xy = uv_to_pixel(uvs, R, R)
+    tri_img, bary_img = rasterize_ids(xy, face_uvs, R, R)
+    covered = tri_img >= 0
+    tri_flat = tri_img.reshape(-1)
+    bary_flat = bary_img.reshape(-1, 2)
+    inside_idx = np.flatnonzero(covered)
+    if gutter > 0 and inside_idx.size:
+        # nearest covered texel of every texel: OpenCV labels each zero pixel of the
+        # input separately (DIST_LABEL_PIXEL) and every pixel with its nearest one's label
+        dist, labels = cv2.distanceTransformWithLabels(
+            (~covered).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+        labels = labels.reshape(-1)
+        lab2flat = np.zeros(int(labels.max()) + 1, dtype=np.int64)
+        lab2flat[labels[inside_idx]] = inside_idx
+        gut_idx = np.flatnonzero((~covered).reshape(-1) & (dist.reshape(-1) <= gutter + 1e-3))
+        nearest = lab2flat[labels[gut_idx]]
+        del dist, labels
+    else:
+        gut_idx = np.zeros(0, dtype=np.int64)
+        nearest = gut_idx
+    texel = np.concatenate([inside_idx, gut_idx])
+    order = np.argsort(texel, kind="stable")
+    texel = texel[order]
+    inside = np.concatenate([np.ones(inside_idx.size, bool), np.zeros(gut_idx.size, bool)])[order]
+    src_flat = np.concatenate([inside_idx, nearest])[order]
+    tri = tri_flat[src_flat].astype(np.int32)
+    bary = bary_flat[texel].copy()
+    if gut_idx.size:
+        g = ~inside
+        rows, cols = np.divmod(texel[g], R)
+        pts = np.stack([cols, rows], axis=1).astype(np.float64)
+        bary[g] = barycentric_of(pts, xy[face_uvs[tri[g]]]).astype(np.float32)
+    # compact index of each texel's source (searchsorted: texel is sorted)
+    src = np.searchsorted(texel, src_flat).astype(np.int32)
+    return TexelMap(R, int(gutter), texel.astype(np.int32), tri, bary.astype(np.float32),
+                    inside, src, layout_digest(uvs, face_uvs, R, gutter))
+
+
+_MEMO: "OrderedDict[str, TexelMap]" = OrderedDict()
+_MEMO_LOCK = threading.Lock()
+#: Maps kept in memory per process (an 8K map is ~0.6 GB).
+MEMO_SIZE = 3
+
+
+def get_texel_map(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int, gutter: int = 4
+                  ) -> TexelMap:
+    """:func:`build_texel_map`, memoised in-process by :func:`layout_digest`."""
+    key = layout_digest(uvs, face_uvs, resolution, gutter)
+    with _MEMO_LOCK:
+        if key in _MEMO:
+            _MEMO.move_to_end(key)
+            return _MEMO[key]
+    tm = build_texel_map(uvs, face_uvs, resolution, gutter)
+    with _MEMO_LOCK:
+        _MEMO[key] = tm
+        while len(_MEMO) > MEMO_SIZE:
+            _MEMO.popitem(last=False)
+    return tm
+
+
+def interpolate(tm: TexelMap, corner_values: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Barycentric interpolation of per-vertex values ``(V, C)`` at every listed texel,
+    using the triangles' vertex indices ``faces (F, 3)`` -> ``(N, C)`` float32."""
+    vals = np.asarray(corner_values, dtype=np.float32)
+    f = np.asarray(faces)[tm.tri]
+    b0 = tm.bary[:, :1]
+    b1 = tm.bary[:, 1:2]
+    v0, v1, v2 = vals[f[:, 0]], vals[f[:, 1]], vals[f[:, 2]]
+    return v2 + b0 * (v0 - v2) + b1 * (v1 - v2)
