@@ -101,28 +101,30 @@ def rasterize_ids(xy: np.ndarray, faces: np.ndarray, width: int, height: int
 
     Returns ``tri (H, W) int32`` (-1 where no triangle covers the pixel centre) and
     ``bary (H, W, 2) float32``: the weights of the triangle's first two corners (the
-    third is ``1 - b0 - b1``).  Where triangles overlap, the one with the highest index
-    wins (deterministic).
+    third is ``1 - b0 - b1``).  Where triangles overlap (e.g. the ICT eyeballs' UVs lie
+    over the face tile), the one with the lowest index wins (deterministic).
     """
     xy = np.asarray(xy, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     tri_xy = xy[faces]
     coef = _edge_coefficients(tri_xy)
-    tri = torch.full((height * width,), -1, dtype=torch.int32)
+    big = np.iinfo(np.int32).max
+    tri = torch.full((height * width,), big, dtype=torch.int32)
     bary = np.zeros((height * width, 2), dtype=np.float32)
-    # batches come in increasing triangle order, so after each batch the pixels whose
-    # winner (scatter-max of the index) is in this batch take this batch's weights
+    # batches come in increasing triangle order, so the winner (scatter-min of the
+    # index) of a pixel is final after the first batch covering it: write its weights then
     for tid, px, py in _candidates(coef, tri_xy, width, height):
         l0, l1, _, inside = _barycentric(coef, tid, px, py)
         flat = (py * width + px)[inside]
         t = tid[inside].astype(np.int32)
-        tri.scatter_reduce_(0, torch.from_numpy(flat), torch.from_numpy(t), reduce="amax",
+        tri.scatter_reduce_(0, torch.from_numpy(flat), torch.from_numpy(t), reduce="amin",
                             include_self=True)
         win = tri.numpy()[flat] == t
-        flat = flat[win]
+        flat = flat[win]  # (pixels won in an earlier batch are rewritten identically)
         bary[flat, 0] = l0[inside][win]
         bary[flat, 1] = l1[inside][win]
     tri = tri.numpy()
+    tri[tri == big] = -1
     return tri.reshape(height, width), bary.reshape(height, width, 2)
 
 

@@ -1,7 +1,9 @@
 """The one place stages register.
 
 Built-in stages are the modules listed in ``BUILTIN``; importing one calls
-:func:`register`.  Tests register toy stages of their own (never listed here), and the
+:func:`register`.  Modules named in ``$CAPTURE_PIPELINE_STAGES`` (comma-separated) are
+imported too: the way to add a site-specific stage without editing this file;
+``CAPTURE_PIPELINE_NO_BUILTIN=1`` leaves the built-in ones out (engine tests).  Tests register toy stages of their own (never listed here), and the
 runner re-imports a stage's ``module`` in worker processes so every executor sees the
 same registry.
 """
@@ -9,6 +11,7 @@ same registry.
 from __future__ import annotations
 
 import importlib
+import os
 
 from .errors import ConfigError
 from .stage import Stage
@@ -44,7 +47,9 @@ def load_builtin() -> None:
     global _loaded
     if _loaded:
         return
-    for mod in BUILTIN:
+    extra = tuple(m for m in os.environ.get("CAPTURE_PIPELINE_STAGES", "").split(",") if m.strip())
+    builtin = () if os.environ.get("CAPTURE_PIPELINE_NO_BUILTIN") == "1" else BUILTIN
+    for mod in builtin + extra:
         try:
             importlib.import_module(mod)
         except ModuleNotFoundError as exc:

@@ -217,6 +217,22 @@ class Runner:
             visit(t)
         return list(seen)
 
+    def check_config(self, nodes: list[Node]) -> None:
+        """Every config override valid and every raw path present, before anything runs."""
+        src = self.ws.source or "workspace"
+        for name in self.ws.stage_overrides:
+            if name not in self.stages:
+                raise ConfigError(f"{src} [stages.{name}]: unknown stage; known stages: {', '.join(sorted(self.stages))}")
+        for o in list(self.ws.rigs.values()) + list(self.ws.subjects.values()):
+            for name in o.overrides:
+                if name not in self.stages:
+                    raise ConfigError(f"{src} [{o.level}s.{o.id}.stages.{name}]: unknown stage")
+            for kind, p in o.raws.items():
+                if not p.exists():
+                    raise ConfigError(f"{src} [{o.level}s.{o.id}].{kind}: path '{p}' does not exist")
+        for n in nodes:
+            self.params(n)
+
     # ------------------------------------------------------------ keys
     def raw_id(self, kind: str, path) -> tuple[str, str]:
         k = str(path)
@@ -271,6 +287,7 @@ class Runner:
             if f not in self.stages:
                 raise ConfigError(f"--force {f}: unknown stage; known stages: {', '.join(sorted(self.stages))}")
         nodes = self.plan(subjects, until, only)
+        self.check_config(nodes)
         ev = self.events
         ev.emit("run_start", nodes=[n.ref for n in nodes], executor=self.executor.name)
         t0 = time.time()

@@ -16,7 +16,27 @@ CHUNK_FRAMES = 60
 AUDIO_SYNC_TOLERANCE_FRAMES = 1.0
 
 # ---------------------------------------------------------------- calibration
-# (filled by calib/: RMS, uncertainty, colour ΔE thresholds)
+#: Per-camera reprojection RMS (px) above which a calibration is flagged: sub-pixel
+#: corner detectors reach 0.1-0.3 px on sharp boards (OpenCV's own sample calibration
+#: of its left01..14 chessboards reports 0.39 px); 0.5 px means blur, bad corners or a
+#: lens the 5-term model does not fit.
+CALIB_RMS_MAX_PX = 0.5
+#: RMS over the image of a camera's 1-sigma projection uncertainty (px, mrcal-style,
+#: from the intrinsics' covariance): above this the board poses did not constrain the
+#: lens well enough (too few poses, poor coverage); texture sampling wants < 0.25 px.
+CALIB_UNCERTAINTY_MAX_PX = 0.25
+#: Cross-validation: RMS projection difference (px) between calibrations on two halves
+#: of the board poses.  mrcal's guidance is that it should be of the order of the
+#: uncertainty; 0.5 px flags a model that does not fit or poses that disagree.
+CALIB_CROSSVAL_MAX_PX = 0.5
+#: Mean CIEDE2000 of corrected chart patches to the reference (issue 4's acceptance;
+#: ~1 is the just-noticeable difference, an affine 3x4 fit of a good camera gets < 1.5).
+CALIB_DE_REFERENCE_MAX = 1.5
+#: Mean CIEDE2000 between any two cameras' corrected patches (issue 4): cameras must
+#: agree with each other better than with the printed chart.
+CALIB_DE_BETWEEN_MAX = 1.0
+#: Minimum fraction of a camera's board images that must give a usable detection.
+CALIB_MIN_DETECTION_FRACTION = 0.3
 
 # ---------------------------------------------------------------- texture
 # (filled by stages/texture.py: PSNR/SSIM, seam, flicker thresholds)

@@ -137,8 +137,7 @@ def fmt(value: Any) -> str:
             return f"{v:.3e}"
         if a >= 1e4:
             return f"{v:.0f}"
-        out = f"{v:.4g}"
-        return "0" if out in ("-0", "0") else out
+        return f"{v:.4g}"
     if isinstance(value, str):
         return value
     return json.dumps(value, sort_keys=True, ensure_ascii=False, default=str)
@@ -148,17 +147,20 @@ def fmt_size(n: Any) -> str:
     """Bytes in binary units (``1.5 MiB``); unknown sizes as an em dash."""
     if not isinstance(n, numbers.Real) or isinstance(n, bool):
         return "\u2014"
+    if abs(n) < 1024:
+        return f"{int(n)} B"
     n = float(n)
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
-        if abs(n) < 1024 or unit == "TiB":
-            return f"{int(n)} B" if unit == "B" else f"{n:.1f} {unit}"
+    for unit in ("KiB", "MiB", "GiB", "TiB"):
         n /= 1024
-    return ""  # unreachable
+        if abs(n) < 1024 or unit == "TiB":
+            break
+    return f"{n:.1f} {unit}"
 
 
 def _natural_key(s: str) -> list:
     """Sort key putting ``S2`` before ``S10``."""
-    return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", s) if t]
+    return [(0, int(t), "") if t.isascii() and t.isdigit() else (1, 0, t)
+            for t in re.split(r"([0-9]+)", s) if t]
 
 
 def _is_number(v: Any) -> bool:
