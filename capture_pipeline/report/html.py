@@ -36,7 +36,9 @@ import jinja2
 import numpy as np
 
 LEVELS = ("rig", "subject")
-STATUSES = ("done", "stale", "missing", "failed")
+#: "blocked" (an input is not available yet) is not in the Page contract but the runner's
+#: NodeState names it; it is rendered rather than rejected.
+STATUSES = ("done", "stale", "missing", "failed", "blocked")
 COMPARES = ("<=", ">=", "<", ">", "==")
 
 #: Rows of a table rendered on a page; longer tables are cut with a note (a stage's
@@ -273,11 +275,14 @@ def _members_view(members: list) -> dict:
 def _provenance_view(p: Page, page_dir: str, producers: dict[str, str]) -> dict:
     prov = p.provenance or {}
     inputs = []
-    for slot, aid in (prov.get("inputs") or {}).items():
-        aid_s = "" if aid is None else str(aid)
-        target = producers.get(aid_s)
-        inputs.append({"slot": slot, "id": aid_s, "short": aid_s[:SHORT_ID] or "\u2014",
-                       "href": _href(target, page_dir) if target else None})
+    for slot, aids in (prov.get("inputs") or {}).items():
+        many = isinstance(aids, (list, tuple))  # e.g. one id per chunk
+        for i, aid in enumerate(aids if many else [aids]):
+            aid_s = "" if aid is None else str(aid)
+            target = producers.get(aid_s)
+            inputs.append({"slot": f"{slot}[{i}]" if many else slot, "id": aid_s,
+                           "short": aid_s[:SHORT_ID] or "\u2014",
+                           "href": _href(target, page_dir) if target else None})
     params = prov.get("params")
     return {
         "stage": prov.get("stage", p.stage),
@@ -404,8 +409,9 @@ def _index_context(site: Site, paths: dict[tuple, str]) -> dict:
             rows.append({"owner": owner, "cells": cells})
         grids.append({"level": level, "title": "Rigs" if level == "rig" else "Subjects",
                       "stages": cols, "rows": rows})
+    shown = [s for s in STATUSES if s != "blocked" or counts[s]]
     return {"site": site, "grids": grids, "failures": failures, "counts": counts,
-            "statuses": STATUSES, "css": "style.css"}
+            "statuses": shown, "css": "style.css"}
 
 
 def render_site(site: Site, out_dir: Path) -> Path:

@@ -1,0 +1,55 @@
+# capture-pipeline: `make demo` and `make test` are all a fresh clone needs.
+PYTHON   ?= python3
+VENV     ?= .venv
+BIN      := $(VENV)/bin
+STAMP    := $(VENV)/.installed
+WORKSPACE ?= demo
+SUBJECT  ?=
+# open3d needs libusb; the simulator speaks with espeak-ng; the report test drives Chromium
+SYSDEPS      := libusb-1.0-0
+SYSDEPS_TEST := libusb-1.0-0 espeak-ng chromium chromium-driver
+
+.PHONY: setup sysdeps sysdeps-test demo test test-fast bench subject report clean distclean
+
+setup: $(STAMP) sysdeps
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# the CPU build of torch first: any other version would pull a multi-GB CUDA build
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+sysdeps:
+	@scripts/sysdeps.sh $(SYSDEPS)
+
+sysdeps-test:
+	@scripts/sysdeps.sh $(SYSDEPS_TEST)
+
+demo: setup
+	$(BIN)/python -m capture_pipeline.demo --out $(WORKSPACE)
+
+test: setup sysdeps-test
+	$(BIN)/python -m pytest -q
+
+test-fast: setup
+	$(BIN)/python -m pytest -q -m "not slow"
+
+bench: setup
+	$(BIN)/python -m bench.run_all
+
+subject: setup
+	@test -n "$(SUBJECT)" || (echo "usage: make subject SUBJECT=<id> [WORKSPACE=dir]" >&2; exit 2)
+	$(BIN)/capture-pipeline run --workspace $(WORKSPACE) --subject $(SUBJECT)
+	$(BIN)/capture-pipeline report --workspace $(WORKSPACE)
+
+report: setup
+	$(BIN)/capture-pipeline report --workspace $(WORKSPACE)
+
+clean:
+	rm -rf demo .cache build bench/results/*.json .pytest_cache
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+
+distclean: clean
+	rm -rf $(VENV) *.egg-info
