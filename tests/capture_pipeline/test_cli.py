@@ -113,3 +113,27 @@ def test_init_writes_a_workspace_that_loads(tmp_path):
     assert ws.subjects["subj01"].raws["capture"] == (tmp_path / "cap").absolute()
     p = cli("init", tmp_path / "w", "--capture", tmp_path / "cap")
     assert p.returncode == 2 and "already exists" in _one_error_line(p)
+
+
+@pytest.mark.browser
+def test_report_of_a_workspace_opens_cleanly_in_chromium(finished, tmp_path):
+    """`capture-pipeline report` renders from the store; the index and every stage page
+    load from file:// with no console errors and no broken images."""
+    from tests.capture_pipeline.report.cdp import Browser, find_chromium
+
+    exe = find_chromium()
+    if exe is None:
+        pytest.skip("headless Chromium not found; install the Debian package 'chromium'")
+    p = cli("report", "-w", finished, "--out", tmp_path / "rep", check=0)
+    index = tmp_path / "rep" / "index.html"
+    assert p.stdout.strip().endswith("index.html") and index.exists()
+    pages = sorted((tmp_path / "rep").rglob("*.html"))
+    assert len(pages) == 5  # index + 4 stage pages
+    b = Browser(exe, tmp_path / "profile")
+    try:
+        for page in pages:
+            r = b.check(page.as_uri())
+            assert r["problems"] == [], (page.name, r["problems"])
+    finally:
+        b.close()
+    assert "toy_sum" in index.read_text()
