@@ -1,0 +1,112 @@
+"""Per-camera intrinsics from planar board views (OpenCV pinhole + k1, k2, p1, p2, k3).
+
+Inputs per view: ``object (n, 3)`` board corners in mm (z = 0) and ``image (n, 2)``
+pixels.  Outputs: ``K (3, 3)``, ``dist (5,)``, per-view board poses (``rvec (3,)``,
+``tvec (3,)`` mm, camera-from-board) and per-view RMS in pixels.
+
+Method: Zhang, "A flexible new technique for camera calibration", PAMI 2000, as
+implemented by ``cv2.calibrateCameraExtended``; views whose RMS is far above the
+others (a mislabelled or blurred detection) are dropped and the fit repeated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+#: Distortion models: name -> which of (k1, k2, p1, p2, k3) are free.
+MODELS: dict[str, tuple[bool, bool, bool, bool, bool]] = {
+    "k1k2p1p2k3": (True, True, True, True, True),
+    "k1k2p1p2": (True, True, True, True, False),
+    "k1k2k3": (True, True, False, False, True),
+    "k1k2": (True, True, False, False, False),
+    "none": (False, False, False, False, False),
+}
+
+
+def model_flags(model: str) -> int:
+    """OpenCV calibration flags fixing the coefficients ``model`` leaves out."""
+    free = MODELS[model]
+    flags = 0
+    if not free[0]:
+        flags |= cv2.CALIB_FIX_K1
+    if not free[1]:
+        flags |= cv2.CALIB_FIX_K2
+    if not (free[2] or free[3]):
+        flags |= cv2.CALIB_ZERO_TANGENT_DIST
+    if not free[4]:
+        flags |= cv2.CALIB_FIX_K3
+    return flags
+
+
+@dataclass
+class IntrinsicsFit:
+    K: np.ndarray
+    dist: np.ndarray
+    rms_px: float
+    used: list[int]                      # indices into the input views
+    rvecs: dict[int, np.ndarray]         # view index -> camera-from-board rotation vector
+    tvecs: dict[int, np.ndarray]         # view index -> translation, mm
+    view_rms: dict[int, float]
+    rejected: dict[int, str] = field(default_factory=dict)  # view index -> reason
+    std: np.ndarray | None = None        # std devs of (fx, fy, cx, cy, k1, k2, p1, p2, k3)
+
+
+def _calibrate(objs, imgs, size, model, K0=None):
+    flags = model_flags(model)
+    if K0 is not None:
+        flags |= cv2.CALIB_USE_INTRINSIC_GUESS
+    K = np.eye(3) if K0 is None else K0.copy()
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    rms, K, dist, rv, tv, std_in, _, per_view = cv2.calibrateCameraExtended(
+        [o.astype(np.float32) for o in objs], [i.astype(np.float32) for i in imgs],
+        tuple(int(v) for v in size), K, np.zeros(5), flags=flags, criteria=crit)
+    return float(rms), K, np.asarray(dist, np.float64).ravel()[:5], rv, tv, std_in.ravel(), per_view.ravel()
+
+
+def calibrate_intrinsics(objects: list[np.ndarray], images: list[np.ndarray], image_size: tuple[int, int],
+                         model: str = "k1k2p1p2k3", outlier_factor: float = 3.0,
+                         outlier_floor_px: float = 1.0, min_views: int = 3,
+                         corner_outlier_px: float = 3.0) -> IntrinsicsFit:
+    """Calibrate one camera; drop views whose median corner error exceeds
+    ``outlier_factor`` x the median over views (and ``outlier_floor_px``), then refit.  Raises ValueError if fewer than
+    ``min_views`` views are usable (the caller names the camera)."""
+    if model not in MODELS:
+        raise ValueError(f"unknown distortion model {model!r}; expected one of {sorted(MODELS)}")
+    idx = list(range(len(objects)))
+    if len(idx) < min_views:
+        raise ValueError(f"{len(idx)} usable board views, need at least {min_views}")
+    rejected: dict[int, str] = {}
+    keep = [np.ones(len(o), bool) for o in objects]  # corners used for this initial fit
+    for _ in range(6):
+        rms, K, dist, rv, tv, std, per_view = _calibrate([objects[i][keep[i]] for i in idx],
+                                                         [images[i][keep[i]] for i in idx], image_size, model)
+        errs = {i: np.linalg.norm(cv2.projectPoints(objects[i].astype(np.float64), r, t, K, dist)[0].reshape(-1, 2)
+                                  - images[i], axis=1) for i, r, t in zip(idx, rv, tv)}
+        # Isolated bad corners are trimmed here (and again, one by one, by the bundle
+        # adjustment); a view whose median corner error is far above the others'
+        # (mislabelled, blurred, moving board) is dropped as a whole.
+        allerr = np.concatenate([errs[i] for i in idx])
+        corner_limit = max(corner_outlier_px, 5 * 1.4826 * float(np.median(allerr)))
+        new_keep = {i: errs[i] <= corner_limit for i in idx}
+        med_view = np.array([np.median(errs[i]) for i in idx])
+        limit = max(outlier_factor * float(np.median(med_view)), outlier_floor_px)
+        bad = [i for i, e in zip(idx, med_view) if e > limit]
+        changed = any(not np.array_equal(new_keep[i], keep[i]) for i in idx)
+        for i in idx:
+            keep[i] = new_keep[i]
+        if changed:
+            continue  # judge views on a fit without the trimmed corners
+        if not bad or len(idx) - len(bad) < min_views:
+            break
+        for i, e in zip(idx, med_view):
+            if e > limit:
+                rejected[i] = f"median corner error {e:.2f} px > {limit:.2f} px ({outlier_factor:g} x the camera's median)"
+        idx = [i for i in idx if i not in rejected]
+    return IntrinsicsFit(K=K, dist=dist, rms_px=rms, used=idx,
+                         rvecs={i: np.asarray(r, np.float64).ravel() for i, r in zip(idx, rv)},
+                         tvecs={i: np.asarray(t, np.float64).ravel() for i, t in zip(idx, tv)},
+                         view_rms={i: float(e) for i, e in zip(idx, per_view)},
+                         rejected=rejected, std=std[:9])

@@ -1,0 +1,86 @@
+"""Rig calibration from corner detections: intrinsics per camera, spanning-tree
+initialisation, one global bundle adjustment.
+
+Input: ``dets[c][p] = (ids (n,) int, pixels (n, 2))`` for camera index ``c`` and board
+pose ``p``, the board's ``obj_pts (n_corners, 3)`` mm and ``sizes[c] = (W, H)``.
+Output: :class:`RigSolution` (the bundle result plus the per-camera fits, the graph
+and the list of rejected views with reasons).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import graph
+from .bundle import BAResult, bundle_adjust, rotmat
+from .intrinsics import IntrinsicsFit, calibrate_intrinsics
+
+
+class DisconnectedCameras(ValueError):
+    def __init__(self, cams: list[int]):
+        super().__init__(f"cameras {cams} share no board pose with camera 0's component")
+        self.cams = cams
+
+
+class CameraFailed(ValueError):
+    def __init__(self, cam: int, why: str):
+        super().__init__(f"camera {cam}: {why}")
+        self.cam, self.why = cam, why
+
+
+@dataclass
+class RigSolution:
+    ba: BAResult
+    fits: dict[int, IntrinsicsFit]
+    W: np.ndarray
+    parent: np.ndarray
+    init_extr: dict[int, tuple[np.ndarray, np.ndarray]]
+    rejected: list[tuple[int, int, str]] = field(default_factory=list)  # (cam, pose, reason)
+
+
+def solve_rig(dets: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]], obj_pts: np.ndarray,
+              sizes: dict[int, tuple[int, int]], *, model: str = "k1k2p1p2k3", huber_px: float = 1.0,
+              outlier_factor: float = 3.0, outlier_px: float = 5.0, min_views: int = 3,
+              init: "RigSolution | None" = None, max_iter: int = 100) -> RigSolution:
+    """Calibrate the rig.  ``init`` (a previous solution of the same rig) replaces the
+    per-camera/spanning-tree initialisation, e.g. for cross-validation halves."""
+    cams = sorted(dets)
+    n = max(cams) + 1
+    rejected: list[tuple[int, int, str]] = []
+    fits: dict[int, IntrinsicsFit] = {}
+    poses_cam: dict[int, dict] = {}
+    for c in cams:
+        keys = sorted(dets[c])
+        try:
+            fit = calibrate_intrinsics([obj_pts[dets[c][p][0]] for p in keys],
+                                       [dets[c][p][1] for p in keys], sizes[c], model=model,
+                                       outlier_factor=outlier_factor, min_views=min_views)
+        except ValueError as exc:
+            raise CameraFailed(c, str(exc)) from None
+        fits[c] = fit
+        for i, why in fit.rejected.items():
+            rejected.append((c, keys[i], why))
+        poses_cam[c] = {keys[i]: (rotmat(fit.rvecs[i]), fit.tvecs[i]) for i in fit.used}
+    W = graph.camera_graph(n, {c: set(poses_cam[c]) for c in cams})
+    parent, missing = graph.spanning_tree(W, root=0)
+    missing = [c for c in missing if c in dets]
+    if missing:
+        raise DisconnectedCameras(missing)
+    if init is None:
+        extr = graph.chain_extrinsics(parent, poses_cam, root=0)
+        board = graph.board_world_poses(extr, poses_cam)
+        K0 = {c: fits[c].K for c in cams}
+        d0 = {c: fits[c].dist for c in cams}
+    else:
+        extr = {c: (init.ba.R[c], init.ba.t[c]) for c in cams}
+        board = {p: init.ba.board[p] for p in init.ba.board}
+        missing_p = {p for c in cams for p in poses_cam[c]} - set(board)
+        board.update({p: v for p, v in graph.board_world_poses(extr, poses_cam).items() if p in missing_p})
+        K0, d0 = dict(init.ba.K), dict(init.ba.dist)
+    views = [(c, p, dets[c][p][0], dets[c][p][1]) for c in cams for p in sorted(poses_cam[c])]
+    ba = bundle_adjust(views, obj_pts, K0, d0, extr, board, model=model, root=0,
+                       huber_px=huber_px, outlier_px=outlier_px, max_iter=max_iter)
+    rejected.extend(ba.rejected_views)
+    return RigSolution(ba, fits, W, parent, extr, rejected)

@@ -1,0 +1,399 @@
+"""The ``calibrate`` stage: a rig calibration session folder -> the rig artifact.
+
+Reads ``session.json``, ``charuco/<cam>/<pose>.png`` (board images; the same pose
+index in two cameras is the same board pose) and ``colorchecker/<cam>/000000.png``
+(see docs/calibration-session-format.md).  Produces schema "rig" v1: ``rig.json``
+(per camera image size, K, dist, R, t world-to-camera in mm, 3x4 colour matrix, RMS,
+projection uncertainty), exports ``colmap/{cameras,images,points3D}.txt``,
+``opencv/<cam>.yml``, ``metashape/cameras.xml``, and ``calibration.json`` (detections
+used / rejected with reasons, per-camera details), plus QA metrics, tables, figures.
+
+Pipeline: detect corners per image (calib.targets) -> per-camera intrinsics
+(calib.intrinsics) -> camera graph + spanning-tree initial poses (calib.graph) -> one
+global bundle adjustment (calib.bundle) -> covariance-based projection uncertainty and
+two-half cross-validation (calib.uncertainty) -> colour correction (calib.colour).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from capture_pipeline import thresholds as TH
+from capture_pipeline.errors import InputError
+from capture_pipeline.exchange import rig as rigio
+from capture_pipeline.exchange.images import decode_image, srgb_decode
+from capture_pipeline.registry import register
+from capture_pipeline.stage import Raw, Result, Stage, field_doc
+
+from . import colour as col
+from . import report as rep
+from .bundle import rodrigues
+from .intrinsics import MODELS
+from .solve import CameraFailed, DisconnectedCameras, RigSolution, solve_rig
+from .targets import BoardSpec, detect
+from .uncertainty import projection_difference, projection_uncertainty
+
+VERSION = "1"
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")
+
+
+@dataclass(frozen=True)
+class Config:
+    distortion_model: str = field_doc("k1k2p1p2k3", "free distortion terms: " + ", ".join(MODELS))
+    min_corners: int = field_doc(8, "ChArUco detections with fewer corners are rejected")
+    subpix_half_window: int = field_doc(11, "cornerSubPix half window (px), capped at 0.4 x corner spacing")
+    homography_tol: float = field_doc(0.12, "reject a detection whose board->image homography RMS exceeds this fraction of a square")
+    marker_tol: float = field_doc(0.06, "reject when marker corners miss the corners' homography by this fraction of a square (wrong square/marker size)")
+    view_outlier_factor: float = field_doc(3.0, "drop a board view whose RMS exceeds this x the camera's median view RMS")
+    huber_px: float = field_doc(1.0, "Huber loss knee of the bundle adjustment (px)")
+    outlier_px: float = field_doc(5.0, "corners further than this (and 5 robust sigmas) are dropped after the first solve")
+    min_views: int = field_doc(4, "minimum usable board views per camera")
+    cross_validate: bool = field_doc(True, "recalibrate on two halves of the board poses and compare projections")
+    colour_affine: bool = field_doc(True, "colour correction with an offset column (3x4) instead of 3x3")
+    colour_saturation: float = field_doc(0.98, "chart patches with a channel above this linear value are not fitted")
+    uncertainty_grid: tuple = field_doc((24, 18), "grid (columns, rows) of the uncertainty / cross-validation maps")
+
+
+# ---------------------------------------------------------------- session reading
+
+def read_session(folder) -> dict:
+    if not folder.exists("session.json"):
+        raise InputError(f"{folder.location}: session.json is missing (not a calibration session folder)")
+    try:
+        s = json.loads(folder.read_bytes("session.json"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{folder.location}/session.json: not valid JSON ({exc})") from None
+    where = f"{folder.location}/session.json"
+    if s.get("format") != "lightstage-calibration-session":
+        raise InputError(f"{where}: format must be 'lightstage-calibration-session', found {s.get('format')!r}")
+    cams = s.get("cameras")
+    if not isinstance(cams, list) or not cams or not all(isinstance(c, str) for c in cams):
+        raise InputError(f"{where}: 'cameras' must be a non-empty list of camera ids")
+    if len(set(cams)) != len(cams):
+        raise InputError(f"{where}: 'cameras' lists a camera twice")
+    res = s.get("resolution")
+    if not (isinstance(res, list) and len(res) == 2 and all(isinstance(v, int) and v > 0 for v in res)):
+        raise InputError(f"{where}: 'resolution' must be [W, H] positive integers, found {res!r}")
+    if s.get("transfer", "srgb") not in ("srgb", "linear"):
+        raise InputError(f"{where}: 'transfer' must be 'srgb' or 'linear', found {s.get('transfer')!r}")
+    s["board_spec"] = BoardSpec.from_json(s.get("board"), f"{where} board")
+    return s
+
+
+def _images_of(folder, sub: str, cam: str) -> dict[int, str]:
+    out = {}
+    prefix = f"{sub}/{cam}/"
+    for rel in folder.files():
+        if not rel.startswith(prefix) or "/" in rel[len(prefix):]:
+            continue
+        stem, dot, ext = rel[len(prefix):].rpartition(".")
+        if "." + ext.lower() not in IMAGE_EXTS:
+            continue
+        if not stem.isdigit():
+            raise InputError(f"{folder.location}/{rel}: camera {cam}: file name must be a 6-digit pose number")
+        out[int(stem)] = rel
+    return out
+
+
+def _decode(folder, rel: str, cam: str) -> np.ndarray:
+    try:
+        return decode_image(folder.read_bytes(rel), "." + rel.rpartition(".")[2], f"{folder.location}/{rel}")
+    except InputError as exc:
+        raise InputError(f"camera {cam}: unreadable image: {exc}") from None
+
+
+def _linear(img: np.ndarray, transfer: str) -> np.ndarray:
+    """Decoded RGB image -> linear float (H, W, 3)."""
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    img = img[..., :3]
+    if img.dtype == np.uint8:
+        x = img.astype(np.float32) / 255.0
+    elif img.dtype == np.uint16:
+        x = img.astype(np.float32) / 65535.0
+    else:
+        return img.astype(np.float32)  # EXR: already linear
+    return srgb_decode(x) if transfer == "srgb" else x
+
+
+def _bgr8(lin: np.ndarray) -> np.ndarray:
+    x = np.clip(lin, 0, 1)
+    enc = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    return np.ascontiguousarray((enc * 255 + 0.5).astype(np.uint8)[..., ::-1])
+
+
+# ---------------------------------------------------------------- the stage
+
+def detect_session(folder, session: dict, config: Config):
+    """Detect the board in every image.  Returns dets[cam_index][pose] = (ids, px),
+    the rejected list [(cam, pose, reason)] and per-camera image counts."""
+    spec: BoardSpec = session["board_spec"]
+    cams = session["cameras"]
+    W, H = session["resolution"]
+    dets, rejected, counts = {}, [], {}
+    for ci, cam in enumerate(cams):
+        files = _images_of(folder, "charuco", cam)
+        counts[cam] = len(files)
+        if not files:
+            raise InputError(f"camera {cam}: never sees the board (no images under charuco/{cam}/ in {folder.location})")
+        dets[ci] = {}
+        for pose, rel in sorted(files.items()):
+            img = _decode(folder, rel, cam)
+            if img.shape[1] != W or img.shape[0] != H:
+                raise InputError(f"camera {cam}: {rel} is {img.shape[1]}x{img.shape[0]}, session.json says {W}x{H}")
+            if img.ndim == 3:
+                img = np.ascontiguousarray(img[..., :3][..., ::-1])  # RGB -> BGR for OpenCV
+            d = detect(img, spec, min_corners=config.min_corners, subpix_half_window=config.subpix_half_window,
+                       homography_tol=config.homography_tol, marker_tol=config.marker_tol)
+            if d.ok:
+                dets[ci][pose] = (d.ids, d.corners)
+            else:
+                rejected.append((cam, pose, d.reason))
+    empty = [cams[c] for c in dets if not dets[c]]
+    if len(empty) == len(cams):
+        reasons = sorted({r for _, _, r in rejected})
+        raise InputError(f"cameras {', '.join(empty)}: the board was not detected in any image; check the board spec "
+                         f"(type {spec.type}, {spec.squares_x}x{spec.squares_y} squares, {spec.dictionary}, "
+                         f"square {spec.square_mm} mm, marker {spec.marker_mm} mm): {'; '.join(reasons[:3])}")
+    for c in dets:
+        if len(dets[c]) < config.min_views:
+            why = sorted({r for cam, _, r in rejected if cam == cams[c]})
+            raise InputError(f"camera {cams[c]}: board found in {len(dets[c])} of {counts[cams[c]]} images, need "
+                             f"{config.min_views} ({'; '.join(why[:3]) or 'no reason'})")
+    return dets, rejected, counts
+
+
+def _median_depth(sol: RigSolution, c: int, obj: np.ndarray) -> float:
+    zs = []
+    R, t = sol.ba.R[c], sol.ba.t[c]
+    for p in sorted({int(p) for p in sol.ba.obs_pose[sol.ba.obs_cam == c]}):
+        Rb, tb = sol.ba.board[p]
+        zs.append(((obj.mean(0) @ Rb.T + tb) @ R.T + t)[2])
+    return float(np.median(zs))
+
+
+def calibrate_session(folder, config: Config):
+    """All the maths of the stage on a RawFolder; returns (rig dict, details dict, solution, extras)."""
+    session = read_session(folder)
+    cams = session["cameras"]
+    spec: BoardSpec = session["board_spec"]
+    W, H = session["resolution"]
+    dets, rejected, counts = detect_session(folder, session, config)
+    obj = spec.object_points()
+    sizes = {c: (W, H) for c in dets}
+    try:
+        sol = solve_rig(dets, obj, sizes, model=config.distortion_model, huber_px=config.huber_px,
+                        outlier_factor=config.view_outlier_factor, outlier_px=config.outlier_px,
+                        min_views=config.min_views)
+    except DisconnectedCameras as exc:
+        raise InputError(f"cameras {', '.join(cams[c] for c in exc.cams)} share no board pose with the rest of the "
+                         f"rig (connected to {cams[0]}); capture poses that they and a connected camera both see") from None
+    except CameraFailed as exc:
+        raise InputError(f"camera {cams[exc.cam]}: intrinsics failed: {exc.why}") from None
+    for c, p, why in sol.rejected:
+        rejected.append((cams[c], p, why))
+    gx, gy = config.uncertainty_grid
+    depth = {c: _median_depth(sol, c, obj) for c in dets}
+    unc_maps = {c: projection_uncertainty(sol.ba.K[c], sol.ba.dist[c], sol.ba.cov_intr[c], sizes[c], depth[c], gx, gy)
+                for c in dets}
+    cross = None
+    if config.cross_validate:
+        cross = _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy)
+    colour = _colour(folder, session, config, cams)
+    rig = {"units": "mm", "cameras": {}}
+    for c, cam in enumerate(cams):
+        M = colour["matrices"].get(cam)
+        rig["cameras"][cam] = rigio.camera_entry(
+            (W, H), sol.ba.K[c], sol.ba.dist[c], sol.ba.R[c], sol.ba.t[c], M, sol.ba.rms_px[c],
+            float(np.sqrt(np.mean(unc_maps[c] ** 2))))
+    extras = dict(session=session, dets=dets, rejected=rejected, counts=counts, unc_maps=unc_maps,
+                  cross=cross, colour=colour, depth=depth)
+    return rig, sol, extras
+
+
+def _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy):
+    """Calibrate on even and on odd board poses; per camera the RMS projection difference
+    map (px) between the two, or None when a half leaves a camera under-constrained."""
+    halves = []
+    for parity in (0, 1):
+        sub = {c: {p: v for p, v in d.items() if p % 2 == parity} for c, d in dets.items()}
+        if any(len(v) < config.min_views for v in sub.values()):
+            return None
+        try:
+            halves.append(solve_rig(sub, obj, sizes, model=config.distortion_model, huber_px=config.huber_px,
+                                    outlier_factor=config.view_outlier_factor, outlier_px=config.outlier_px,
+                                    min_views=config.min_views, init=sol))
+        except (DisconnectedCameras, CameraFailed):
+            return None
+    a, b = halves
+    return {c: projection_difference((a.ba.K[c], a.ba.dist[c], a.ba.R[c], a.ba.t[c]),
+                                     (b.ba.K[c], b.ba.dist[c], b.ba.R[c], b.ba.t[c]), sizes[c], depth[c], gx, gy)
+            for c in dets}
+
+
+def _colour(folder, session, config, cams):
+    out = {"matrices": {}, "before": {}, "after": {}, "measured": {}, "de_before": {}, "de_after": {},
+           "missing": []}
+    chart = session.get("chart")
+    if not chart:
+        out["missing"] = list(cams)
+        return out
+    ref_name = chart.get("reference", col.REFERENCE)
+    try:
+        ref = col.reference_linear_srgb(ref_name)
+    except KeyError:
+        raise InputError(f"{folder.location}/session.json chart.reference: unknown chart {ref_name!r}") from None
+    out["reference"] = ref
+    transfer = session.get("transfer", "srgb")
+    for cam in cams:
+        files = _images_of(folder, "colorchecker", cam)
+        if not files:
+            out["missing"].append(cam)
+            continue
+        rel = files[min(files)]
+        lin = _linear(_decode(folder, rel, cam), transfer)
+        quads = col.find_chart(_bgr8(lin))
+        if quads is None:
+            raise InputError(f"camera {cam}: no ColorChecker found in {folder.location}/{rel}")
+        meas, _ = col.patch_means(lin, quads)
+        valid = np.all(meas < config.colour_saturation, axis=1)
+        if valid.sum() < 8:
+            raise InputError(f"camera {cam}: {rel}: only {valid.sum()} of 24 chart patches unsaturated")
+        M = col.fit_correction(meas, ref, affine=config.colour_affine, valid=valid)
+        after = col.apply_correction(M, meas)
+        out["matrices"][cam] = M
+        out["measured"][cam] = meas
+        out["after"][cam] = after
+        out["de_before"][cam] = col.delta_e2000(np.clip(meas, 0, None), ref)
+        out["de_after"][cam] = col.delta_e2000(np.clip(after, 0, None), ref)
+    names = [c for c in cams if c in out["after"]]
+    between = 0.0
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            between = max(between, float(np.mean(col.delta_e2000(np.clip(out["after"][a], 0, None),
+                                                                 np.clip(out["after"][b], 0, None)))))
+    out["between_max"] = between if len(names) > 1 else None
+    return out
+
+
+def run(inputs, config: Config) -> Result:
+    folder = inputs["session"]
+    rig, sol, ex = calibrate_session(folder, config)
+    return build_result(rig, sol, ex, config)
+
+
+def build_result(rig: dict, sol: RigSolution, ex: dict, config: Config) -> Result:
+    session, cams = ex["session"], ex["session"]["cameras"]
+    spec: BoardSpec = session["board_spec"]
+    W, H = session["resolution"]
+    r = Result(schema="rig")
+    r.attrs = {"cameras": cams, "resolution": [W, H], "units": "mm", "board": spec.to_json(),
+               "n_poses": len(sol.ba.board), "distortion_model": config.distortion_model}
+    r.json("rig.json", rig)
+    for name, data in rigio.write_colmap_text(rig).items():
+        r.file(f"colmap/{name}", data, "text/plain")
+    for cam in cams:
+        r.file(f"opencv/{cam}.yml", rigio.write_opencv_yaml(rig["cameras"][cam]), "application/x-yaml")
+    r.file("metashape/cameras.xml", rigio.write_metashape_xml(rig), "application/xml")
+
+    inl = sol.ba.inlier
+    used = {cam: len(ex["dets"][c]) - sum(1 for cc, _, _ in sol.rejected if cc == c) for c, cam in enumerate(cams)}
+    details = {"board": spec.to_json(), "images": ex["counts"], "used_views": used,
+               "rejected": [{"camera": c, "pose": int(p), "reason": why} for c, p, why in ex["rejected"]],
+               "corners_total": int(len(inl)), "corners_outliers": int((~inl).sum()),
+               "spanning_tree": {cams[c]: (cams[int(p)] if p >= 0 else None) for c, p in enumerate(sol.parent)},
+               "shared_poses": sol.W.tolist(), "ba_iterations": sol.ba.iterations,
+               "ba_seconds": sol.ba.seconds, "sigma_px": float(np.sqrt(sol.ba.sigma2)),
+               "intrinsics_std": {cams[c]: np.sqrt(np.maximum(np.diag(sol.ba.cov_intr[c]), 0)).tolist() for c in sol.ba.K}}
+    r.json("calibration.json", details)
+
+    # ---- metrics
+    rms = [sol.ba.rms_px[c] for c in range(len(cams))]
+    r.metric("rms_px_max", max(rms), threshold=TH.CALIB_RMS_MAX_PX, unit="px",
+             label="worst camera reprojection RMS", headline=True)
+    unc = [rig["cameras"][cam]["uncertainty_px"] for cam in cams]
+    r.metric("uncertainty_px_max", max(unc), threshold=TH.CALIB_UNCERTAINTY_MAX_PX, unit="px",
+             label="worst camera projection uncertainty (RMS over image, 1 sigma)", headline=True)
+    if ex["cross"] is not None:
+        cv = [float(np.sqrt(np.mean(ex["cross"][c] ** 2))) for c in range(len(cams))]
+        r.metric("crossval_px_max", max(cv), threshold=TH.CALIB_CROSSVAL_MAX_PX, unit="px",
+                 label="worst camera cross-validation difference (two halves of the board poses)", headline=True)
+    else:
+        cv = [None] * len(cams)
+        r.metric("crossval_px_max", "n/a", label="cross-validation skipped (too few poses per half)")
+    n_imgs = sum(ex["counts"].values())
+    r.metric("detections_used", sum(used.values()), label="board views used")
+    r.metric("detections_rejected", len(ex["rejected"]), label="board views rejected (see table)")
+    frac = min(used[cam] / max(ex["counts"][cam], 1) for cam in cams)
+    r.metric("detection_fraction_min", frac, threshold=TH.CALIB_MIN_DETECTION_FRACTION, compare=">=",
+             label="lowest fraction of a camera's images used")
+    r.metric("images", n_imgs, label="board images read")
+    r.metric("ba_seconds", sol.ba.seconds, unit="s", label="bundle adjustment time")
+    r.metric("corners", int(inl.sum()), label="corners in the final solve")
+    for c, cam in enumerate(cams):
+        r.metric(f"rms_px/{cam}", rms[c], threshold=TH.CALIB_RMS_MAX_PX, unit="px", label=f"{cam} RMS")
+    colour = ex["colour"]
+    if colour["after"]:
+        da = [float(np.mean(colour["de_after"][c])) for c in colour["after"]]
+        r.metric("delta_e_after_max", max(da), threshold=TH.CALIB_DE_REFERENCE_MAX, label="worst camera mean CIEDE2000 to the chart after correction", headline=True)
+        if colour["between_max"] is not None:
+            r.metric("delta_e_between_max", colour["between_max"], threshold=TH.CALIB_DE_BETWEEN_MAX,
+                     label="worst camera pair mean CIEDE2000 after correction", headline=True)
+    if colour["missing"]:
+        r.metric("colour_missing", len(colour["missing"]), threshold=0, label="cameras without a chart image (identity colour matrix)")
+
+    # ---- tables
+    rows = []
+    for c, cam in enumerate(cams):
+        K, d = sol.ba.K[c], sol.ba.dist[c]
+        std = np.sqrt(np.maximum(np.diag(sol.ba.cov_intr[c]), 0))
+        rows.append({"camera": cam, "images": ex["counts"][cam], "used": used[cam],
+                     "rejected": ex["counts"][cam] - used[cam], "rms_px": round(rms[c], 4),
+                     "fx": round(K[0, 0], 3), "fy": round(K[1, 1], 3), "cx": round(K[0, 2], 3), "cy": round(K[1, 2], 3),
+                     "sd_fx": round(std[0], 4), "k1": round(d[0], 5), "k2": round(d[1], 5),
+                     "uncertainty_px": round(unc[c], 4), "crossval_px": None if cv[c] is None else round(cv[c], 4),
+                     "tree_parent": None if sol.parent[c] < 0 else cams[int(sol.parent[c])]})
+    r.table("cameras", rows, caption="per camera: detections, reprojection RMS, intrinsics and uncertainty")
+    r.table("rejected", [{"camera": c, "pose": int(p), "reason": why} for c, p, why in ex["rejected"]],
+            caption="board views rejected, with the reason")
+    if colour["after"]:
+        r.table("colour", [{"camera": cam, "de_before_mean": round(float(np.mean(colour["de_before"][cam])), 3),
+                            "de_after_mean": round(float(np.mean(colour["de_after"][cam])), 3),
+                            "de_after_max": round(float(np.max(colour["de_after"][cam])), 3)}
+                           for cam in colour["after"]], caption="CIEDE2000 to the chart reference, per camera")
+
+    # ---- figures
+    names, szs = cams, [(W, H)] * len(cams)
+    pxc = [sol.ba.obs_px[(sol.ba.obs_cam == c) & inl] for c in range(len(cams))]
+    rsc = [sol.ba.residuals[(sol.ba.obs_cam == c) & inl] for c in range(len(cams))]
+    r.figure("residual_histogram", rep.residual_histogram(sol.ba.residuals[inl], TH.CALIB_RMS_MAX_PX),
+             caption="corner residuals after bundle adjustment (all cameras)")
+    r.figure("residual_vectors", rep.residual_vectors(names, szs, pxc, rsc), caption="image-space residual vectors")
+    r.figure("coverage", rep.coverage(names, szs, pxc), caption="where each camera saw board corners")
+    r.figure("uncertainty", rep.uncertainty_maps(names, szs, [ex["unc_maps"][c] for c in range(len(cams))]),
+             caption="projection uncertainty (1 sigma) at the board's median distance")
+    obj = spec.object_points()
+    nx, ny = spec.squares_x - 1, spec.squares_y - 1
+    corner_idx = [0, nx - 1, nx * ny - 1, nx * (ny - 1)]
+    boards = np.array([obj[corner_idx] @ Rb.T + tb for Rb, tb in sol.ba.board.values()])
+    extr = [(sol.ba.R[c], sol.ba.t[c]) for c in range(len(cams))]
+    r.figure("rig_3d", rep.rig_3d(names, extr, [sol.ba.K[c] for c in range(len(cams))], szs, boards),
+             caption="camera frusta and board poses (world = first camera)")
+    centres = np.array([-R.T @ t for R, t in extr])
+    r.figure("camera_graph", rep.camera_graph(names, centres, sol.W, sol.parent),
+             caption="camera graph: shared board poses and the spanning tree used for initialisation")
+    if colour["after"]:
+        cn = list(colour["after"])
+        r.figure("colour_patches", rep.chart_patches(cn, [colour["measured"][c] for c in cn],
+                                                     [colour["after"][c] for c in cn], colour["reference"]),
+                 caption="chart patches per camera before / after colour correction")
+    return r
+
+
+STAGE = register(Stage(name="calibrate", level="rig", inputs=(Raw("session"),), config=Config,
+                       version=VERSION, run=run, module=__name__,
+                       doc="rig calibration: intrinsics, extrinsics (one bundle adjustment), colour correction"))

@@ -1,0 +1,228 @@
+"""Calibration targets: board specs, their corner geometry, and corner detection.
+
+A board is planar; its corners live at ``z = 0`` in the board frame, in millimetres.
+Corner ids are row-major indices over the board's inner-corner grid
+(``(squares_x - 1) * (squares_y - 1)`` of them), for ChArUco boards (the ids OpenCV's
+``CharucoDetector`` returns) and plain chessboards alike.  A :class:`Detection` holds
+``ids (n,) int32`` and ``corners (n, 2) float64`` pixels (OpenCV convention: pixel
+centres at integer coordinates), or ``None`` plus the reason the image was rejected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from capture_pipeline.errors import InputError
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    """A ChArUco board or a plain chessboard (``squares_*`` count squares, not corners)."""
+
+    type: str
+    squares_x: int
+    squares_y: int
+    square_mm: float
+    marker_mm: float = 0.0
+    dictionary: str = "DICT_5X5_250"
+    legacy_pattern: bool = False
+
+    @staticmethod
+    def from_json(d: dict, where: str = "session.json board") -> "BoardSpec":
+        """Parse the session's ``board`` object; raises InputError naming the bad field."""
+        if not isinstance(d, dict):
+            raise InputError(f"{where}: expected an object, found {d!r}")
+        btype = d.get("type")
+        if btype not in ("charuco", "chessboard"):
+            raise InputError(f"{where}.type: expected 'charuco' or 'chessboard', found {btype!r}")
+        try:
+            sx, sy = int(d["squares_x"]), int(d["squares_y"])
+            sq = float(d["square_mm"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"{where}: squares_x, squares_y and square_mm are required numbers ({exc})") from None
+        if sx < 3 or sy < 3 or sq <= 0:
+            raise InputError(f"{where}: need squares_x, squares_y >= 3 and square_mm > 0, found {sx}, {sy}, {sq}")
+        marker = float(d.get("marker_mm", 0.0) or 0.0)
+        dictionary = str(d.get("dictionary", "DICT_5X5_250"))
+        if btype == "charuco":
+            if not 0 < marker < sq:
+                raise InputError(f"{where}.marker_mm: expected 0 < marker_mm < square_mm ({sq}), found {marker}")
+            if not hasattr(cv2.aruco, dictionary):
+                raise InputError(f"{where}.dictionary: unknown ArUco dictionary {dictionary!r}")
+        return BoardSpec(btype, sx, sy, sq, marker, dictionary, bool(d.get("legacy_pattern", False)))
+
+    @property
+    def n_corners(self) -> int:
+        return (self.squares_x - 1) * (self.squares_y - 1)
+
+    def object_points(self) -> np.ndarray:
+        """``(n_corners, 3)`` corner positions in mm, row-major over the inner grid."""
+        nx, ny = self.squares_x - 1, self.squares_y - 1
+        j, i = np.meshgrid(np.arange(nx), np.arange(ny))
+        pts = np.stack([(j.ravel() + 1) * self.square_mm, (i.ravel() + 1) * self.square_mm,
+                        np.zeros(nx * ny)], axis=1)
+        if self.type == "chessboard":  # origin at the first inner corner, as OpenCV's samples
+            pts[:, :2] -= self.square_mm
+        return pts
+
+    def charuco_board(self) -> "cv2.aruco.CharucoBoard":
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        board = cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), self.square_mm,
+                                       self.marker_mm, d)
+        board.setLegacyPattern(self.legacy_pattern)
+        return board
+
+    def to_json(self) -> dict:
+        return {"type": self.type, "squares_x": self.squares_x, "squares_y": self.squares_y,
+                "square_mm": self.square_mm, "marker_mm": self.marker_mm,
+                "dictionary": self.dictionary, "legacy_pattern": self.legacy_pattern}
+
+
+@dataclass
+class Detection:
+    """Corners found in one image, or why it was rejected (``ids``/``corners`` then None)."""
+
+    ids: np.ndarray | None
+    corners: np.ndarray | None
+    reason: str | None = None
+    n_markers: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return self.reason is None
+
+
+def to_grey8(img: np.ndarray) -> np.ndarray:
+    """Any decoded image (grey/BGR/BGRA, 8/16-bit/float) -> 8-bit grey for detection."""
+    if img.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        img = cv2.cvtColor(img, code)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        img = np.clip(np.asarray(img, np.float64) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return img
+
+
+def _homography_residual(obj_xy: np.ndarray, img_xy: np.ndarray) -> float:
+    """RMS pixel residual of the least-squares board->image homography."""
+    H, _ = cv2.findHomography(obj_xy.astype(np.float64), img_xy.astype(np.float64), 0)
+    if H is None:
+        return np.inf
+    p = np.c_[obj_xy, np.ones(len(obj_xy))] @ H.T
+    pred = p[:, :2] / p[:, 2:3]
+    return float(np.sqrt(np.mean(np.sum((pred - img_xy) ** 2, axis=1))))
+
+
+def _pixels_per_mm(obj_xy: np.ndarray, img_xy: np.ndarray) -> float:
+    """Median image scale of the board (px per mm) from the corner cloud's spread."""
+    so = np.sqrt(np.linalg.det(np.cov(obj_xy.T)) + 1e-12) ** 0.5
+    si = np.sqrt(abs(np.linalg.det(np.cov(img_xy.T))) + 1e-12) ** 0.5
+    return si / so
+
+
+def check_detection(spec: BoardSpec, ids: np.ndarray, corners: np.ndarray, *, min_corners: int,
+                    homography_tol: float, marker_tol: float = 0.06, marker_obj: np.ndarray | None = None,
+                    marker_img: np.ndarray | None = None) -> str | None:
+    """Reason to reject a detection, or None.
+
+    Rejected: fewer than ``min_corners`` corners; corners (nearly) collinear (no
+    constraint on the focal length); a board->image homography whose RMS residual
+    exceeds ``homography_tol`` times the imaged square size (mislabelled corners, or a
+    board spec that does not match the printed board; lens distortion bends a board by
+    far less than that over the part one image sees).
+    """
+    n = 0 if ids is None else len(ids)
+    if n < min_corners:
+        return f"too few corners ({n} < {min_corners})"
+    obj = spec.object_points()[ids, :2]
+    sv = np.linalg.svd(obj - obj.mean(0), compute_uv=False)
+    if sv[1] < 0.5 * spec.square_mm * np.sqrt(n) / 4:
+        return "corners nearly collinear"
+    px_per_mm = _pixels_per_mm(obj, corners)
+    tol = homography_tol * spec.square_mm * px_per_mm
+    res = _homography_residual(obj, corners)
+    if res > tol:
+        return f"inconsistent homography (corner RMS {res:.2f} px > {tol:.2f} px)"
+    if marker_obj is not None and marker_img is not None and len(marker_obj) >= 8:
+        # Marker corners predicted from the corners' homography: a wrong square_mm /
+        # marker_mm ratio moves them by a fraction of a square, distortion barely does.
+        H, _ = cv2.findHomography(obj.astype(np.float64), corners.astype(np.float64), 0)
+        p = np.c_[marker_obj, np.ones(len(marker_obj))] @ H.T
+        res_m = float(np.sqrt(np.mean(np.sum((p[:, :2] / p[:, 2:3] - marker_img) ** 2, axis=1))))
+        tol_m = marker_tol * spec.square_mm * px_per_mm
+        if res_m > tol_m:
+            return (f"marker corners disagree with the board spec (RMS {res_m:.2f} px > "
+                    f"{tol_m:.2f} px from the corners' homography: check square_mm/marker_mm)")
+    return None
+
+
+def detect(img: np.ndarray, spec: BoardSpec, *, min_corners: int = 8, subpix_half_window: int = 11,
+           homography_tol: float = 0.12, marker_tol: float = 0.06) -> Detection:
+    """Find the board's corners in one decoded image (any depth / channel count)."""
+    grey = to_grey8(img)
+    if spec.type == "chessboard":
+        return _detect_chessboard(grey, spec, subpix_half_window, homography_tol)
+    return _detect_charuco(grey, spec, min_corners, subpix_half_window, homography_tol, marker_tol)
+
+
+def _subpix(grey: np.ndarray, corners: np.ndarray, half_window: int, spacing_px: float) -> np.ndarray:
+    # The window must stay inside one square, or it locks onto the neighbouring corner.
+    hw = int(max(2, min(half_window, np.floor(0.4 * spacing_px))))
+    c = corners.astype(np.float32).reshape(-1, 1, 2).copy()
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+    cv2.cornerSubPix(grey, c, (hw, hw), (-1, -1), crit)
+    return c.reshape(-1, 2).astype(np.float64)
+
+
+def _min_spacing(corners: np.ndarray) -> float:
+    d = np.linalg.norm(corners[:, None, :] - corners[None, :, :], axis=2)
+    d[np.arange(len(d)), np.arange(len(d))] = np.inf
+    return float(np.min(d)) if len(d) > 1 else 10.0
+
+
+def _detect_chessboard(grey, spec, half_window, homography_tol) -> Detection:
+    pattern = (spec.squares_x - 1, spec.squares_y - 1)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    found, c = cv2.findChessboardCorners(grey, pattern, flags=flags)
+    if not found:
+        return Detection(None, None, f"no {pattern[0]}x{pattern[1]} chessboard found")
+    c = c.reshape(-1, 2).astype(np.float64)
+    c = _subpix(grey, c, half_window, _min_spacing(c))
+    ids = np.arange(spec.n_corners, dtype=np.int32)
+    reason = check_detection(spec, ids, c, min_corners=spec.n_corners, homography_tol=homography_tol)
+    if reason:
+        return Detection(None, None, reason)
+    return Detection(ids, c)
+
+
+def _detect_charuco(grey, spec, min_corners, half_window, homography_tol, marker_tol) -> Detection:
+    board = spec.charuco_board()
+    det = cv2.aruco.CharucoDetector(board, cv2.aruco.CharucoParameters(), cv2.aruco.DetectorParameters())
+    cc, ci, mc, mi = det.detectBoard(grey)
+    n_markers = 0 if mi is None else len(mi)
+    if ci is None or len(ci) == 0:
+        why = "no ChArUco markers found" if n_markers == 0 else f"{n_markers} markers but no corners"
+        return Detection(None, None, f"{why} ({spec.dictionary}, {spec.squares_x}x{spec.squares_y})",
+                         n_markers)
+    ids = ci.ravel().astype(np.int32)
+    c = cc.reshape(-1, 2).astype(np.float64)
+    if len(c) >= 2:
+        c = _subpix(grey, c, half_window, _min_spacing(c))
+    marker_obj = marker_img = None
+    if mi is not None and len(mi):
+        objs = board.getObjPoints()
+        bids = list(board.getIds().ravel())
+        pos = {int(b): k for k, b in enumerate(bids)}
+        keep = [k for k, m in enumerate(mi.ravel()) if int(m) in pos]
+        if keep:
+            marker_obj = np.concatenate([np.asarray(objs[pos[int(mi.ravel()[k])]])[:, :2] for k in keep])
+            marker_img = np.concatenate([np.asarray(mc[k]).reshape(4, 2) for k in keep]).astype(np.float64)
+    reason = check_detection(spec, ids, c, min_corners=min_corners, homography_tol=homography_tol,
+                             marker_tol=marker_tol, marker_obj=marker_obj, marker_img=marker_img)
+    if reason:
+        return Detection(None, None, reason, n_markers)
+    return Detection(ids, c, None, n_markers)

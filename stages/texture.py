@@ -1,0 +1,544 @@
+"""Texture: project every camera's frame into the template's UV layout, every frame.
+
+Inputs: the ingest artifact (frames via :class:`capture_pipeline.frames.FrameReader`),
+the rig artifact (``rig.json``: K, dist, R, t, colour_matrix per camera) and a
+``mesh_sequence`` (faces, packed UVs, per-chunk vertices in mm).  Per frame and chunk
+of frames it writes (schema ``texture`` v1):
+
+- ``textures/<frame:06d>.exr``: ``R x R`` linear half-float RGBA, tiled 64 x 64, ZIP;
+  RGB in the rig's common linear colour space, A = coverage (0 unseen .. 1 fully
+  trusted); unobserved texels carry the nearest observed colour and A = 0; texels
+  outside every UV island and its gutter are 0, A = 0;
+- ``previews/<frame:06d>.png``: 8-bit sRGB preview (``preview_size``), unobserved
+  island texels shown magenta;
+- ``stats/<start:06d>.npy``: ``(n, S, S, 3)`` float16 per frame of the chunk: view
+  count, weight sum, coverage on the ``stats_size`` grid;
+- ``dominant/<start:06d>.npy``: ``(n, S, S)`` int8 index (into attrs ``cameras``) of the
+  camera with the largest weight, -1 where none sees the texel;
+- ``flicker/<start:06d>.npy``: ``(2, S, S, 3)`` float32 sum and sum of squares over the
+  chunk's frames of the texture on the ``S`` grid (for the temporal flicker QA).
+
+Per-frame algorithm (docs/texture.md): positions and normals on a ``geometry`` texel
+grid (``min(resolution, geometry_resolution)``), per camera a z-buffer of the mesh and a
+distance-to-edge map, a depth test and a weight per texel and view
+(:func:`capture_pipeline.blend.view_weight`); colours band-split: low band = weighted
+mean of all views' Gaussian-pyramid level ``band_level`` on the geometry grid, high band
+(full image minus that level) from the ``detail_views`` best views at full resolution.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from capture_pipeline.blend import (colour_correct, fill_nearest, lowpass_pyramid, sample,
+                                    smoothstep, to_level, top_k, view_weight)
+from capture_pipeline.errors import ConfigError, InputError
+from capture_pipeline.projection import RigCamera, parse_rig, project, vertex_normals
+from capture_pipeline.registry import register
+from capture_pipeline.stage import Chunked, Input, Result, Stage, field_doc
+from capture_pipeline.texel_map import TexelMap, get_texel_map, interpolate
+from capture_pipeline.thresholds import CHUNK_FRAMES
+from capture_pipeline.visibility import camera_maps, point_visibility
+
+VERSION = "1"
+
+
+@dataclass(frozen=True)
+class Config:
+    """Texture stage options."""
+
+    resolution: int = field_doc(2048, "texture width = height in texels (512..8192)")
+    geometry_resolution: int = field_doc(
+        2048, "texel grid on which positions, visibility and weights are computed; when "
+              "smaller than resolution they are interpolated bilinearly (pixel positions, "
+              "weights) to full resolution")
+    cameras: tuple = field_doc((), "camera ids to use (empty: every rig camera in the capture)")
+    cos_power: float = field_doc(2.0, "exponent k of cos(view angle) in the view weight")
+    footprint_power: float = field_doc(1.0, "exponent of the image-space texel area (f/z)^2 "
+                                            "in the view weight (0 disables)")
+    grazing_limit_deg: float = field_doc(75.0, "views beyond this angle to the normal get weight 0")
+    fade_px: float = field_doc(24.0, "weights ramp from 0 at silhouettes, depth "
+                                     "discontinuities and the image border to 1 at this "
+                                     "distance (full-resolution pixels)")
+    depth_scale: float = field_doc(0.25, "z-buffer resolution as a fraction of the camera's")
+    depth_eps_rel: float = field_doc(0.005, "visible when depth <= z-buffer x (1 + this)")
+    discontinuity_rel: float = field_doc(0.02, "a z-buffer jump above this fraction of the "
+                                               "depth is a depth discontinuity")
+    band_level: int = field_doc(2, "Gaussian-pyramid level splitting low from high band "
+                                   "(0: no split, plain weighted average of all views)")
+    detail_views: int = field_doc(2, "views blended for the high band (the best by weight)")
+    detail_power: float = field_doc(2.0, "the high-band views are blended with weight^this")
+    gutter: int = field_doc(4, "texels of gutter around every UV island")
+    trusted_weight: float = field_doc(1.0, "coverage = min(1, sum over views of "
+                                           "cos x fade / this): 1 = one frontal unfaded view")
+    preview_size: int = field_doc(1024, "preview PNG width = height")
+    stats_size: int = field_doc(512, "grid of the per-frame view count / weight / coverage "
+                                     "and dominant-camera maps")
+    write_exr: bool = field_doc(True, "write textures/<frame>.exr")
+    write_preview: bool = field_doc(True, "write previews/<frame>.png")
+    qa_frame: int = field_doc(0, "frame whose texture, coverage and crops the QA shows")
+
+    def __post_init__(self) -> None:
+        if not 512 <= self.resolution <= 8192 or not 64 <= self.geometry_resolution <= 8192:
+            raise ValueError("resolution must be in 512..8192 and geometry_resolution in 64..8192")
+        if self.band_level < 0 or self.band_level > 6 or self.detail_views < 1:
+            raise ValueError("band_level must be 0..6 and detail_views >= 1")
+        if not 0 < self.grazing_limit_deg < 90 or self.depth_scale <= 0 or self.depth_scale > 1:
+            raise ValueError("grazing_limit_deg must be in (0, 90) and depth_scale in (0, 1]")
+
+
+# ---------------------------------------------------------------- the per-frame maths
+
+@dataclass
+class FrameTexture:
+    """One frame's texture, compact over the full-resolution texel map's texels."""
+
+    rgb: np.ndarray          # (N, 3) float32 common linear RGB
+    coverage: np.ndarray     # (N,) float32 in [0, 1]
+    geo: TexelMap            # the geometry-grid map the stats live on
+    view_count: np.ndarray   # (Ng,) uint8
+    weight_sum: np.ndarray   # (Ng,) float32
+    dominant: np.ndarray     # (Ng,) int16, -1 = unseen
+    coverage_g: np.ndarray   # (Ng,) float32 coverage on the geometry grid
+    timings: dict
+
+
+def texel_maps(uvs, face_uvs, cfg: Config) -> tuple[TexelMap, TexelMap]:
+    """The full-resolution map and the geometry-grid map (memoised per layout)."""
+    R = cfg.resolution
+    G = min(R, cfg.geometry_resolution)
+    tm = get_texel_map(uvs, face_uvs, R, cfg.gutter)
+    if G == R:
+        return tm, tm
+    # enough coarse gutter to cover the fine gutter plus the bilinear footprint
+    g_gut = int(math.ceil(cfg.gutter * G / R)) + 2
+    return tm, get_texel_map(uvs, face_uvs, G, g_gut)
+
+
+def _coarse_coords(tm: TexelMap, G: int, which: np.ndarray) -> np.ndarray:
+    """Positions ``(n, 2)`` (x, y) on the G-grid of full-resolution texels ``which``."""
+    rows, cols = np.divmod(tm.texel[which], tm.resolution)
+    s = np.float32(G / tm.resolution)
+    return np.stack([(cols + 0.5) * s - 0.5, (rows + 0.5) * s - 0.5], axis=1).astype(np.float32)
+
+
+def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
+                  face_uvs: np.ndarray, cams: list[RigCamera], read, cfg: Config,
+                  ) -> FrameTexture:
+    """Texture one frame.
+
+    ``vertices (V, 3)`` mm, ``faces (F, 3)``, packed ``uvs (T, 2)``, ``face_uvs (F, 3)``;
+    ``cams`` the cameras to use; ``read(cam_id)`` -> ``(H, W, 3)`` float32 linear camera
+    RGB, or None when that camera's frame is missing.
+    """
+    timings = {"visibility": 0.0, "decode": 0.0, "sampling": 0.0, "blending": 0.0}
+    t0 = time.perf_counter()
+    tm, gm = texel_maps(uvs, face_uvs, cfg)
+    timings["texel_map"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    R, G = tm.resolution, gm.resolution
+    verts = np.asarray(vertices, dtype=np.float32)
+    faces = np.asarray(faces, dtype=np.int64)
+    P = interpolate(gm, verts, faces)
+    Nrm = interpolate(gm, vertex_normals(verts, faces), faces)
+    Nrm /= np.maximum(np.linalg.norm(Nrm, axis=1, keepdims=True), 1e-12)
+    Ng, V = gm.n, len(cams)
+    centroid = verts.mean(axis=0)
+    # footprint reference: the median camera's focal / distance, so weights are O(1)
+    ref = float(np.median([c.focal / np.linalg.norm(c.center - centroid) for c in cams]))
+    cos_limit = math.cos(math.radians(cfg.grazing_limit_deg))
+    W = np.zeros((Ng, V), dtype=np.float32)
+    PX = np.zeros((V, Ng, 2), dtype=np.float32)
+    trust = np.zeros(Ng, dtype=np.float32)
+    Pc = [np.ascontiguousarray(P[:, i]) for i in range(3)]
+    Nc = [np.ascontiguousarray(Nrm[:, i]) for i in range(3)]
+    for v, cam in enumerate(cams):
+        maps = camera_maps(verts, faces, cam, cfg.depth_scale, cfg.discontinuity_rel)
+        px, z = project(P, cam)
+        vis, ed = point_visibility(maps, px, z, cfg.depth_eps_rel)
+        C = cam.center.astype(np.float32)
+        dx, dy, dz = C[0] - Pc[0], C[1] - Pc[1], C[2] - Pc[2]
+        cos = (Nc[0] * dx + Nc[1] * dy + Nc[2] * dz) / np.sqrt(dx * dx + dy * dy + dz * dz)
+        W[:, v] = view_weight(cos, z, cam.focal, ed, vis, cos_power=cfg.cos_power,
+                              footprint_power=cfg.footprint_power, ref_scale=ref,
+                              fade_px=cfg.fade_px, cos_limit=cos_limit)
+        seen = W[:, v] > 0
+        trust[seen] += np.clip(cos[seen], 0, 1) * smoothstep(ed[seen] / cfg.fade_px)
+        PX[v] = np.nan_to_num(px, nan=-1e6)
+    timings["visibility"] += time.perf_counter() - t0
+
+    # full-resolution texels (inside islands); gutter texels copy from their source later
+    t0 = time.perf_counter()
+    ins = np.flatnonzero(tm.inside)
+    if G == R:
+        gidx = ins
+        cg = None
+    else:
+        cg = _coarse_coords(tm, G, ins)
+        lut = np.full(G * G, -1, dtype=np.int64)
+        lut[gm.texel] = np.arange(gm.n)
+        nr = np.clip(np.rint(cg[:, 1]).astype(np.int64), 0, G - 1)
+        nc = np.clip(np.rint(cg[:, 0]).astype(np.int64), 0, G - 1)
+        gidx = lut[nr * G + nc]
+        if (gidx < 0).any():  # cannot happen with the gutter rule; guard anyway
+            gidx = np.where(gidx < 0, 0, gidx)
+
+    K = cfg.detail_views if cfg.band_level > 0 else V
+    topi, topw = top_k(W, K)
+    has = topw > 0
+    view_count = (W > 0).sum(axis=1).astype(np.uint8)
+    weight_sum = W.sum(axis=1)
+    dominant = np.where(has[:, 0], topi[:, 0], -1).astype(np.int16)
+    top_full = np.where(has, topi, -1)[gidx]  # (n_in, K)
+    n_in = ins.size
+    L = cfg.band_level
+    Lnum = np.zeros((Ng, 3), dtype=np.float32)
+    Lden = np.zeros(Ng, dtype=np.float32)
+    Hnum = np.zeros((n_in, 3), dtype=np.float32)
+    Hden = np.zeros(n_in, dtype=np.float32)
+    timings["blending"] += time.perf_counter() - t0
+
+    for v, cam in enumerate(cams):
+        sel_f = np.flatnonzero((top_full == v).any(axis=1))
+        wv = W[:, v]
+        sel_g = np.flatnonzero(wv > 0)
+        if sel_g.size == 0 and sel_f.size == 0:
+            continue
+        t0 = time.perf_counter()
+        img = read(cam.id)
+        timings["decode"] += time.perf_counter() - t0
+        if img is None:
+            raise InputError(f"camera {cam.id}: frame missing although weights were computed")
+        t0 = time.perf_counter()
+        img = np.ascontiguousarray(img, dtype=np.float32)
+        low_img = lowpass_pyramid(img, L) if L > 0 else img
+        c = colour_correct(sample(low_img, to_level(PX[v, sel_g], L)), cam.colour)
+        Lnum[sel_g] += wv[sel_g, None] * c
+        Lden[sel_g] += wv[sel_g]
+        if L > 0 and sel_f.size:
+            if cg is None:
+                pxf = PX[v, gidx[sel_f]]
+                wf = wv[gidx[sel_f]]
+            else:
+                dense = gm.scatter(np.concatenate([PX[v], wv[:, None]], axis=1), dtype=np.float32)
+                up = sample(dense, cg[sel_f])
+                pxf, wf = up[:, :2], up[:, 2]
+            hi = sample(img, pxf) - sample(low_img, to_level(pxf, L))
+            hi = colour_correct(hi, cam.colour, offset=False)
+            wf = np.power(np.maximum(wf, 0), cfg.detail_power)
+            Hnum[sel_f] += wf[:, None] * hi
+            Hden[sel_f] += wf
+        timings["sampling"] += time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    seen = Lden > 0
+    low = np.zeros((Ng, 3), dtype=np.float32)
+    low[seen] = Lnum[seen] / Lden[seen, None]
+    cover_g = np.clip(trust / cfg.trusted_weight, 0, 1).astype(np.float32)
+    # dense geometry-grid images, unobserved texels filled from the nearest observed one
+    known = np.zeros(G * G, dtype=bool)
+    known[gm.texel[seen]] = True
+    low_d = fill_nearest(gm.scatter(low, dtype=np.float32), known.reshape(G, G))
+    if cg is None:
+        rgb = low_d.reshape(-1, 3)[tm.texel[ins]]
+        cov = cover_g[gidx]
+    else:
+        rgb = sample(low_d, cg)
+        cov = sample(gm.scatter(cover_g[:, None], dtype=np.float32), cg).reshape(-1)
+    if L > 0:
+        ok = Hden > 0
+        rgb[ok] += Hnum[ok] / Hden[ok, None]
+    out_rgb = np.zeros((tm.n, 3), dtype=np.float32)
+    out_cov = np.zeros(tm.n, dtype=np.float32)
+    out_rgb[ins] = rgb
+    out_cov[ins] = cov
+    out_rgb = out_rgb[tm.src]
+    out_cov = out_cov[tm.src]
+    timings["blending"] += time.perf_counter() - t0
+    return FrameTexture(out_rgb, out_cov, gm, view_count, weight_sum, dominant, cover_g, timings)
+
+
+def dense_rgba(tm: TexelMap, ft: FrameTexture, dtype=np.float16) -> np.ndarray:
+    """``(R, R, 4)`` image (row 0 = top) of a frame texture; 0 outside islands + gutter."""
+    R = tm.resolution
+    out = np.zeros((R * R, 4), dtype=dtype)
+    out[tm.texel, :3] = ft.rgb
+    out[tm.texel, 3] = ft.coverage
+    return out.reshape(R, R, 4)
+
+
+# ---------------------------------------------------------------- encoding
+
+#: Colour of unobserved island texels in previews (linear magenta).
+UNSEEN_RGB = (1.0, 0.0, 1.0)
+
+
+def downsample(img: np.ndarray, size: int) -> np.ndarray:
+    """Area-average a square ``(R, R, C)`` image (any float dtype) to ``(size, size, C)``
+    float32, a strip of rows at a time (bounded memory at 8K)."""
+    R = img.shape[0]
+    if R == size:
+        return img.astype(np.float32)
+    out = np.zeros((size, size, img.shape[2]), dtype=np.float32)
+    rows_per = max(1, (R // size)) * max(1, 256 * size // R)
+    for r0 in range(0, R, rows_per):
+        strip = img[r0:r0 + rows_per].astype(np.float32)
+        o0 = r0 * size // R
+        o1 = min(size, (r0 + strip.shape[0]) * size // R)
+        if o1 > o0:
+            out[o0:o1] = cv2.resize(strip, (size, o1 - o0), interpolation=cv2.INTER_AREA
+                                    ).reshape(o1 - o0, size, -1)
+    return out
+
+
+def preview_png(rgba: np.ndarray, size: int, island: np.ndarray) -> bytes:
+    """8-bit sRGB preview; unobserved texels of the islands magenta, background black."""
+    from capture_pipeline.exchange.images import encode_png, to_srgb8
+
+    small = downsample(rgba, size)
+    isl = cv2.resize(island.astype(np.float32), (size, size), interpolation=cv2.INTER_AREA) > 0.5
+    a = small[:, :, 3]
+    rgb = small[:, :, :3]
+    unseen = isl & (a < 1e-3)
+    rgb[unseen] = UNSEEN_RGB
+    rgb[~isl] = 0
+    return encode_png(to_srgb8(rgb))
+
+
+def encode_exr(rgba: np.ndarray) -> bytes:
+    from capture_pipeline.exchange.images import write_exr
+
+    return write_exr(None, rgba, pixel_type="half")
+
+
+def _grid_stats(ft: FrameTexture, S: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(S, S, 3)`` float16 (view count, weight sum, coverage) and ``(S, S)`` int8 dominant
+    camera on the stats grid (nearest sampling of the geometry grid)."""
+    gm = ft.geo
+    G = gm.resolution
+    st = np.stack([ft.view_count.astype(np.float32), ft.weight_sum, ft.coverage_g], axis=1)
+    dense = gm.scatter(st, dtype=np.float32)
+    dom = gm.scatter(ft.dominant.astype(np.int8), fill=-1)
+    idx = ((np.arange(S) + 0.5) * G / S).astype(np.int64)
+    return dense[idx][:, idx].astype(np.float16), dom[idx][:, idx]
+
+
+# ---------------------------------------------------------------- the stage
+
+class MeshSequence:
+    """Read access to a ``mesh_sequence`` artifact (faces, packed UVs, chunked vertices)."""
+
+    def __init__(self, view):
+        self.view = view
+        a = view.attrs
+        self.n_frames = int(a["n_frames"])
+        self.chunk_frames = int(a.get("chunk_frames", CHUNK_FRAMES))
+        self.faces = view.array("faces.npy").astype(np.int64)
+        self.uvs = view.array("uvs.npy").astype(np.float32)
+        self.face_uvs = view.array("face_uvs.npy").astype(np.int64)
+        self._cache: tuple[int, np.ndarray] | None = None
+
+    def vertices(self, frame: int) -> np.ndarray:
+        if not 0 <= frame < self.n_frames:
+            raise InputError(f"meshes: frame {frame} outside 0..{self.n_frames - 1}")
+        start = frame // self.chunk_frames * self.chunk_frames
+        if self._cache is None or self._cache[0] != start:
+            self._cache = (start, self.view.array(f"vertices/{start:06d}.npy"))
+        return self._cache[1][frame - start]
+
+
+def _cameras(inputs, cfg: Config, reader) -> list[RigCamera]:
+    rig = parse_rig(inputs["rig"].json("rig.json"))
+    ids = list(cfg.cameras) if cfg.cameras else [c for c in rig if c in reader.cameras]
+    for c in ids:
+        if c not in rig:
+            raise ConfigError(f"texture.cameras: camera '{c}' is not in the rig ({', '.join(rig)})")
+        if c not in reader.cameras:
+            raise ConfigError(f"texture.cameras: camera '{c}' is not in the capture")
+    if not ids:
+        raise InputError("texture: no camera is in both the rig and the capture")
+    W, H = reader.resolution
+    out = []
+    for c in ids:
+        cam = rig[c]
+        if (W, H) != cam.size:  # capture stored at another size than calibrated: rescale K
+            s = W / cam.size[0]
+            if abs(H / cam.size[1] - s) > 1e-3:
+                raise InputError(f"camera {c}: capture resolution {W}x{H} is not a scaled "
+                                 f"copy of the rig's {cam.size[0]}x{cam.size[1]}")
+            from capture_pipeline.camera import scale_intrinsics
+            cam = RigCamera(c, scale_intrinsics(cam.K, s), cam.dist, cam.R, cam.t, (W, H), cam.colour)
+        out.append(cam)
+    return out
+
+
+def _n_frames(inputs, cfg: Config) -> int:
+    from capture_pipeline.frames import FrameReader
+
+    n_mesh = int(inputs["meshes"].attrs["n_frames"])
+    n_cap = FrameReader(inputs["ingest"]).n_frames
+    if n_mesh > n_cap:
+        raise InputError(f"meshes: {n_mesh} frames but the capture has only {n_cap}")
+    return n_mesh
+
+
+def run_chunk(inputs, cfg: Config, frames: range) -> Result:
+    from capture_pipeline.frames import FrameReader
+
+    reader = FrameReader(inputs["ingest"])
+    cams = _cameras(inputs, cfg, reader)
+    ms = MeshSequence(inputs["meshes"])
+    res = Result(schema="texture")
+    S = min(cfg.stats_size, cfg.resolution)
+    stats, doms = [], []
+    fsum = fsq = None
+    timings = []
+    tm, _ = texel_maps(ms.uvs, ms.face_uvs, cfg)
+    island = tm.scatter(np.ones(tm.n, bool), fill=False)
+    for f in frames:
+        avail = [c for c in cams if reader.available(c.id, f)]
+        if not avail:
+            raise InputError(f"frame {f}: no camera has this frame")
+        ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail,
+                           lambda cid, f=f: reader.read(cid, f), cfg)
+        t0 = time.perf_counter()
+        rgba = dense_rgba(tm, ft)
+        if cfg.write_exr:
+            res.file(f"textures/{f:06d}.exr", encode_exr(rgba), media_type="image/x-exr")
+        if cfg.write_preview:
+            res.file(f"previews/{f:06d}.png", preview_png(rgba, min(cfg.preview_size, cfg.resolution), island),
+                     media_type="image/png")
+        st, dom = _grid_stats(ft, S)
+        # dominant ids index the chunk's available cameras; remap to the rig camera order
+        remap = np.array([cams.index(c) for c in avail] + [-1], dtype=np.int8)
+        doms.append(remap[dom.astype(np.int64)])
+        stats.append(st)
+        small = downsample(rgba, S)[:, :, :3].astype(np.float64)
+        fsum = small if fsum is None else fsum + small
+        fsq = small ** 2 if fsq is None else fsq + small ** 2
+        ft.timings["encode"] = time.perf_counter() - t0  # with previews and stats
+        timings.append({"frame": f, **{k: round(v, 4) for k, v in ft.timings.items()}})
+    start = frames.start
+    res.array(f"stats/{start:06d}.npy", np.stack(stats), units="views, weight, coverage")
+    res.array(f"dominant/{start:06d}.npy", np.stack(doms), units="camera index")
+    res.array(f"flicker/{start:06d}.npy", np.stack([fsum, fsq]).astype(np.float32),
+              units="sum, sum of squares of linear RGB")
+    res.json(f"timings/{start:06d}.json", timings)
+    res.attrs = {"cameras": [c.id for c in cams]}
+    return res
+
+
+def finalize(inputs, cfg: Config, chunks: list) -> Result:
+    from capture_pipeline.exchange.images import decode_image, encode_png, to_srgb8
+    from capture_pipeline.seams import interior_step, seam_samples, seam_step
+    from capture_pipeline.thresholds import TEXTURE_MIN_OBSERVED, TEXTURE_SEAM_RATIO_MAX
+
+    ms = MeshSequence(inputs["meshes"])
+    res = Result(schema="texture")
+    n = sum(len(c.array(m)) for c in chunks for m in c.members() if m.startswith("stats/"))
+    qa = min(max(cfg.qa_frame, 0), n - 1)
+    tm, _ = texel_maps(ms.uvs, ms.face_uvs, cfg)
+    R = tm.resolution
+    island = tm.scatter(tm.inside, fill=False)
+    # per-frame stats and flicker over the sequence
+    fsum = fsq = None
+    tim = []
+    qa_stats = qa_dom = exr = None
+    for c in chunks:
+        for m in c.members():
+            if m.startswith("flicker/"):
+                a = c.array(m).astype(np.float64)
+                fsum = a[0] if fsum is None else fsum + a[0]
+                fsq = a[1] if fsq is None else fsq + a[1]
+            elif m.startswith("timings/"):
+                tim.extend(c.json(m))
+        start = min(int(m.split("/")[1][:6]) for m in c.members() if m.startswith("stats/"))
+        st_name = f"stats/{start:06d}.npy"
+        st = c.array(st_name)
+        if start <= qa < start + len(st):
+            qa_stats = st[qa - start].astype(np.float32)
+            qa_dom = c.array(f"dominant/{start:06d}.npy")[qa - start]
+            exr = c.bytes(f"textures/{qa:06d}.exr") if f"textures/{qa:06d}.exr" in c.members() else None
+    S = qa_stats.shape[0]
+    isl_s = cv2.resize(island.astype(np.float32), (S, S), interpolation=cv2.INTER_AREA) > 0.5
+    vc, cov = qa_stats[:, :, 0], qa_stats[:, :, 2]
+    res.metric("observed_fraction", float((vc[isl_s] > 0).mean()), threshold=TEXTURE_MIN_OBSERVED,
+               compare=">=", label="island texels seen by at least one camera (QA frame)",
+               headline=True)
+    res.metric("multi_view_fraction", float((vc[isl_s] >= 2).mean()),
+               label="island texels seen by two or more cameras (QA frame)")
+    res.metric("mean_coverage", float(cov[isl_s].mean()), label="mean alpha over island texels")
+    if n > 1:
+        mean = fsum / n
+        std = np.sqrt(np.maximum(fsq / n - mean ** 2, 0)).mean(axis=2)
+        ok = isl_s & (cov > 0.5)
+        res.metric("flicker_median", float(np.median(std[ok])) if ok.any() else float("nan"),
+                   unit="linear", label="median texel std over the sequence (covered texels)")
+        res.figure("flicker", encode_png(_colormap(std / max(np.percentile(std[ok], 99), 1e-6)
+                                                   if ok.any() else std)),
+                   caption="temporal flicker: per-texel std over the sequence (99th pct = white)")
+    res.figure("coverage", encode_png(_colormap(cov)), caption="coverage (alpha) of the QA frame")
+    res.figure("dominant_camera", encode_png(_camera_colours(qa_dom)),
+               caption="camera with the largest weight per texel (QA frame); black = unseen")
+    if exr is not None:
+        tex = decode_image(exr, ".exr", f"textures/{qa:06d}.exr")
+        a, b = seam_samples(ms.faces, ms.face_uvs, ms.uvs, R)
+        s_seam = seam_step(tex[:, :, :3], a, b, weight=tex[:, :, 3])
+        s_in = interior_step(tex[:, :, :3], island & (tex[:, :, 3] > 0.999))
+        res.metric("seam_ratio", s_seam / s_in if s_in > 0 else float("nan"),
+                   threshold=TEXTURE_SEAM_RATIO_MAX, label="mean colour step across UV seams / "
+                   "between neighbouring texels inside islands", headline=True)
+        for name, (u, v) in CROPS.items():
+            res.figure(f"crop_{name}", encode_png(to_srgb8(_crop(tex, u, v, 256))),
+                       caption=f"100% crop ({name}) of frame {qa}")
+    if tim:
+        keys = [k for k in ("decode", "visibility", "sampling", "blending", "encode") if k in tim[0]]
+        res.table("timings", [{"stage part": k, "mean s/frame": round(float(np.mean([t[k] for t in tim])), 3)}
+                              for k in keys], caption="time per frame by part")
+    return res
+
+
+#: 100% crop centres (packed UV) in the ICT layout: eye, lips, cheek (from the template's
+#: 68 landmarks).
+CROPS = {"eye": (0.177, 0.717), "lips": (0.25, 0.435), "cheek": (0.153, 0.519)}
+
+
+def _crop(tex: np.ndarray, u: float, v: float, size: int) -> np.ndarray:
+    R = tex.shape[0]
+    size = min(size, R)
+    c, r = int(u * R), int((1 - v) * R)
+    r0 = int(np.clip(r - size // 2, 0, R - size))
+    c0 = int(np.clip(c - size // 2, 0, R - size))
+    return tex[r0:r0 + size, c0:c0 + size, :3].astype(np.float32)
+
+
+def _colormap(x: np.ndarray) -> np.ndarray:
+    import matplotlib
+
+    return (matplotlib.colormaps["viridis"](np.clip(np.nan_to_num(x), 0, 1))[:, :, :3] * 255
+            ).astype(np.uint8)
+
+
+def _camera_colours(dom: np.ndarray) -> np.ndarray:
+    import matplotlib
+
+    pal = (np.asarray(matplotlib.colormaps["tab20"].colors + matplotlib.colormaps["tab20b"].colors)
+           * 255).astype(np.uint8)
+    out = pal[np.maximum(dom.astype(np.int64), 0) % len(pal)]
+    out[dom < 0] = 0
+    return out
+
+
+register(Stage(
+    name="texture", level="subject",
+    inputs=(Input("ingest"), Input("rig", sources=("calibrate", "import_rig")),
+            Input("meshes", sources=("track", "import_meshes"))),
+    config=Config, version=VERSION,
+    chunked=Chunked(n_frames=_n_frames, run_chunk=run_chunk, finalize=finalize,
+                    chunk_frames=CHUNK_FRAMES),
+    doc="all views projected into the template's UV layout, every frame", module=__name__))

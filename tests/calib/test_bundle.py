@@ -1,0 +1,138 @@
+"""Bundle adjustment and rig solving on pure-math synthetic observations (tests/calib/simrig.py):
+exactness without noise, accuracy consistent with the reported covariance with noise,
+the analytic Jacobian against finite differences, outlier handling, the gauge and scale,
+and disconnected cameras."""
+
+import numpy as np
+import pytest
+
+from calib import bundle as B
+from calib.evaluate import rig_errors, summary
+from calib.solve import DisconnectedCameras, solve_rig
+from calib.targets import BoardSpec
+from capture_pipeline.exchange.rig import camera_entry
+
+from .simrig import make_observations, make_rig
+
+SPEC = BoardSpec("charuco", 10, 8, 25.0, 18.0)
+OBJ = SPEC.object_points()
+
+
+def as_rig(cams, K=None, dist=None, extr=None):
+    out = {"units": "mm", "cameras": {}}
+    for c, cam in cams.items():
+        out["cameras"][f"c{c}"] = camera_entry(cam["size"], cam["K"] if K is None else K[c],
+                                               cam["dist"] if dist is None else dist[c],
+                                               cam["R"] if extr is None else extr[c][0],
+                                               cam["t"] if extr is None else extr[c][1])
+    return out
+
+
+def solved_rig(cams, sol):
+    return as_rig(cams, sol.ba.K, sol.ba.dist, {c: (sol.ba.R[c], sol.ba.t[c]) for c in cams})
+
+
+def test_jacobian_matches_finite_differences():
+    cams = make_rig(3, seed=4)
+    dets, board = make_observations(cams, OBJ, n_poses=8, seed=5)
+    # Express everything in camera 0's frame (the solver's gauge: camera 0 fixed at I, 0).
+    R0, t0 = cams[0]["R"], cams[0]["t"]
+    for cam in cams.values():
+        cam["R"], cam["t"] = cam["R"] @ R0.T, cam["t"] - cam["R"] @ R0.T @ t0
+    board = {p: (R0 @ R, R0 @ t + t0) for p, (R, t) in board.items()}
+    views = [(c, p, *dets[c][p]) for c in cams for p in dets[c]]
+    L = B._Layout(sorted(cams), sorted({v[1] for v in views}), "k1k2p1p2k3", 0)
+    x = B._pack(L, {c: cams[c]["K"] for c in cams}, {c: cams[c]["dist"] for c in cams},
+                {c: B.rodrigues(cams[c]["R"]) + 0.01 for c in cams}, {c: cams[c]["t"] for c in cams},
+                {p: B.rodrigues(board[p][0]) for p in board}, {p: board[p][1] for p in board})
+    _, J = B._evaluate(L, x, views, OBJ, True)
+    J = J.toarray()
+    rng = np.random.default_rng(0)
+    for k in rng.choice(L.n, 40, replace=False):
+        h = 1e-6 * max(1.0, abs(x[k]))
+        xp, xm = x.copy(), x.copy()
+        xp[k] += h
+        xm[k] -= h
+        fd = (B._evaluate(L, xp, views, OBJ, False)[0] - B._evaluate(L, xm, views, OBJ, False)[0]) / (2 * h)
+        assert np.abs(J[:, k] - fd).max() <= 1e-4 * max(1.0, np.abs(fd).max()), k
+
+
+def test_noise_free_rig_is_recovered_exactly():
+    cams = make_rig(6, seed=1)
+    dets, _ = make_observations(cams, OBJ, n_poses=40, noise_px=0.0, seed=2)
+    sol = solve_rig(dets, OBJ, {c: cams[c]["size"] for c in cams})
+    s = summary(rig_errors(solved_rig(cams, sol), as_rig(cams)))
+    assert s["centre_mm"] < 1e-5 and s["angle_deg"] < 1e-5 and s["fx_rel"] < 1e-9
+    assert max(sol.ba.rms_px.values()) < 1e-6
+    # Gauge: camera 0 at the origin; scale: metric (the board's 25 mm squares).
+    assert np.allclose(sol.ba.R[0], np.eye(3)) and np.allclose(sol.ba.t[0], 0)
+    Rg0, tg0 = cams[0]["R"], cams[0]["t"]
+    Cg1 = -cams[1]["R"].T @ cams[1]["t"]
+    d_gt = np.linalg.norm(Rg0 @ Cg1 + tg0)
+    assert np.linalg.norm(-sol.ba.R[1].T @ sol.ba.t[1]) == pytest.approx(d_gt, rel=1e-8)
+
+
+@pytest.fixture(scope="module")
+def noisy():
+    cams = make_rig(8, seed=0)
+    dets, board = make_observations(cams, OBJ, n_poses=120, noise_px=0.2, seed=1)
+    sol = solve_rig(dets, OBJ, {c: cams[c]["size"] for c in cams})
+    return cams, dets, sol
+
+
+def test_noisy_rig_accuracy_and_reported_uncertainty(noisy):
+    cams, dets, sol = noisy
+    # RMS of a 2-D residual with 0.2 px per axis: 0.2*sqrt(2) minus the fitted share.
+    for c in cams:
+        assert 0.25 < sol.ba.rms_px[c] < 0.29
+    assert np.sqrt(sol.ba.sigma2) == pytest.approx(0.2, rel=0.05)
+    errs = rig_errors(solved_rig(cams, sol), as_rig(cams))
+    for c in cams:
+        std = np.sqrt(np.diag(sol.ba.cov_intr[c]))
+        e = errs[f"c{c}"]
+        # Focal and principal point errors are within 4 of their reported sigmas.
+        assert abs(e["fx_rel"] * cams[c]["K"][0, 0]) < 4 * std[0] + 1e-9
+        assert abs(e["cx_px"]) < 4 * std[2] and abs(e["cy_px"]) < 4 * std[3]
+        # This simulated rig has narrow lenses (f = 2 W) seeing a small board: the
+        # principal point is the weakest parameter (sigma ~1 px) and dominates the
+        # orientation error; centres are sub-millimetre.
+        assert e["centre_mm"] < 1.0 and e["angle_deg"] < 0.15
+
+
+def test_global_bundle_beats_chained_initialisation(noisy):
+    cams, dets, sol = noisy
+    chained = as_rig(cams, {c: sol.fits[c].K for c in cams}, {c: sol.fits[c].dist for c in cams}, sol.init_extr)
+    e_chain = summary(rig_errors(chained, as_rig(cams)))
+    e_ba = summary(rig_errors(solved_rig(cams, sol), as_rig(cams)))
+    assert e_ba["centre_mm"] < 0.7 * e_chain["centre_mm"]
+    assert e_ba["angle_deg"] < 0.7 * e_chain["angle_deg"]
+
+
+def test_outlier_corners_are_dropped():
+    cams = make_rig(5, seed=7)
+    dets, _ = make_observations(cams, OBJ, n_poses=40, noise_px=0.1, seed=8)
+    rng = np.random.default_rng(9)
+    bad = 0
+    for c in dets:
+        for p in list(dets[c])[:3]:
+            ids, px = dets[c][p]
+            px = px.copy()
+            k = rng.choice(len(ids), 3, replace=False)
+            px[k] += rng.choice([-1, 1], (3, 2)) * rng.uniform(8, 20, (3, 2))
+            dets[c][p] = (ids, px)
+            bad += 3
+    sol = solve_rig(dets, OBJ, {c: cams[c]["size"] for c in cams})
+    assert (~sol.ba.inlier).sum() == bad
+    s = summary(rig_errors(solved_rig(cams, sol), as_rig(cams)))
+    assert s["centre_mm"] < 2.0 and max(sol.ba.rms_px.values()) < 0.16
+
+
+def test_disconnected_cameras_are_named():
+    cams = make_rig(4, seed=3)
+    dets, _ = make_observations(cams, OBJ, n_poses=30, noise_px=0.1, seed=4)
+    # Cameras 2 and 3 only ever see poses no other camera sees: renumber theirs.
+    for c in (2, 3):
+        dets[c] = {p + 1000: v for p, v in dets[c].items()}
+    with pytest.raises(DisconnectedCameras) as exc:
+        solve_rig(dets, OBJ, {c: cams[c]["size"] for c in cams})
+    assert exc.value.cams == [2, 3]

@@ -1,0 +1,103 @@
+"""The calibrate stage on session folders: bad input fails with one line naming the
+camera and the cause; a run through the engine (capture_pipeline.testing.run_stage)
+stores the rig and its exports."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from calib.stage import Config, run
+from capture_pipeline.errors import InputError
+from capture_pipeline.testing import DirFolder
+
+from .test_realdata import make_session
+
+FAST = Config(cross_validate=False)
+
+
+def _edit_session(path, **changes):
+    s = json.loads((path / "session.json").read_text())
+    s.update(changes)
+    (path / "session.json").write_text(json.dumps(s))
+
+
+def test_camera_that_never_sees_the_board(tmp_path):
+    sess = make_session(tmp_path)
+    _edit_session(sess, cameras=["left", "right", "top"])
+    with pytest.raises(InputError, match=r"camera top: never sees the board"):
+        run({"session": DirFolder(sess)}, FAST)
+
+
+def test_camera_whose_images_show_no_board(tmp_path):
+    sess = make_session(tmp_path)
+    (sess / "charuco" / "top").mkdir()
+    blank = (np.full((480, 640), 128, np.uint8))
+    import cv2
+    for k in range(5):
+        cv2.imwrite(str(sess / "charuco" / "top" / f"{k:06d}.png"), blank)
+    _edit_session(sess, cameras=["left", "right", "top"])
+    with pytest.raises(InputError, match=r"camera top: board found in 0 of 5 images.*no 9x6 chessboard found"):
+        run({"session": DirFolder(sess)}, FAST)
+
+
+def test_wrong_board_spec_names_cameras_and_spec(tmp_path):
+    sess = make_session(tmp_path)
+    _edit_session(sess, board={"type": "chessboard", "squares_x": 12, "squares_y": 7, "square_mm": 25.0})
+    with pytest.raises(InputError, match=r"cameras left, right: the board was not detected in any image; check the board spec"):
+        run({"session": DirFolder(sess)}, FAST)
+
+
+def test_unknown_dictionary_is_a_spec_error(tmp_path):
+    sess = make_session(tmp_path)
+    _edit_session(sess, board={"type": "charuco", "squares_x": 10, "squares_y": 7, "square_mm": 25.0,
+                               "marker_mm": 18.0, "dictionary": "DICT_9X9_1"})
+    with pytest.raises(InputError, match=r"board.dictionary: unknown ArUco dictionary 'DICT_9X9_1'"):
+        run({"session": DirFolder(sess)}, FAST)
+
+
+def test_unreadable_image_names_camera_and_file(tmp_path):
+    sess = make_session(tmp_path)
+    (sess / "charuco" / "right" / "000003.jpg").write_bytes(b"not a jpeg at all")
+    with pytest.raises(InputError, match=r"camera right: unreadable image: .*charuco/right/000003.jpg"):
+        run({"session": DirFolder(sess)}, FAST)
+
+
+def test_wrong_image_size_is_reported(tmp_path):
+    sess = make_session(tmp_path)
+    _edit_session(sess, resolution=[1280, 960])
+    with pytest.raises(InputError, match=r"camera left: charuco/left/000000.jpg is 640x480, session.json says 1280x960"):
+        run({"session": DirFolder(sess)}, FAST)
+
+
+def test_cameras_sharing_no_pose_are_named(tmp_path):
+    sess = make_session(tmp_path)
+    d = sess / "charuco" / "right"
+    for f in sorted(d.iterdir()):
+        f.rename(d / f"{int(f.stem) + 100:06d}.jpg")
+    with pytest.raises(InputError, match=r"cameras right share no board pose with the rest of the rig"):
+        run({"session": DirFolder(sess)}, FAST)
+
+
+def test_rejected_views_are_listed_with_reason(tmp_path):
+    sess = make_session(tmp_path)
+    # Overwrite one right image with a left one of another pose: the chessboard is found
+    # but it is the wrong board pose, so its corners disagree with the others.
+    shutil.copy(sess / "charuco" / "left" / "000004.jpg", sess / "charuco" / "right" / "000007.jpg")
+    r = run({"session": DirFolder(sess)}, FAST)
+    rows = r.tables["rejected"]["rows"]
+    assert [(row["camera"], row["pose"]) for row in rows] == [("right", 7)], rows
+    assert "inconsistent with the other cameras' views of pose 7" in rows[0]["reason"]
+    assert r.metrics["rms_px_max"].value < 0.3
+
+
+def test_stage_runs_through_the_engine(tmp_path):
+    from capture_pipeline.testing import run_stage
+    sess = make_session(tmp_path / "s")
+    view = run_stage("calibrate", raws={"session": sess}, store=tmp_path / "store",
+                     overrides={"calibrate": {"cross_validate": False}})
+    assert view.manifest is not None
+    rig = view.json("rig.json")
+    assert set(rig["cameras"]) == {"left", "right"}
+    assert "colmap/cameras.txt" in view.members()
