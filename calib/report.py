@@ -10,11 +10,27 @@ from __future__ import annotations
 
 import io
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+
+class _LazyPyplot:
+    """``matplotlib.pyplot`` (Agg backend) imported on first use, so that importing the
+    calibrate stage (the CLI's no-op rerun) does not pay for matplotlib."""
+
+    _mod = None
+
+    def __getattr__(self, name):
+        if _LazyPyplot._mod is None:
+            import matplotlib  # noqa: PLC0415
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as mpl_plt  # noqa: PLC0415
+
+            _LazyPyplot._mod = mpl_plt
+        return getattr(_LazyPyplot._mod, name)
+
+
+plt = _LazyPyplot()
 
 
 def _png(fig) -> bytes:

@@ -301,12 +301,17 @@ def synth(out: Path, frames: int = typer.Option(60, help="frames to render"),
           cameras: int = typer.Option(24, help="cameras on the dome"),
           seed: int = typer.Option(0, help="random seed (same seed, same bytes)"),
           audio: Optional[Path] = typer.Option(None, help="48 kHz WAV to drive the performance (else espeak-ng)"),
-          texture_size: int = typer.Option(1024, "--texture-size", help="ground-truth texture size")):
+          texture_size: int = typer.Option(1024, "--texture-size", help="ground-truth texture size"),
+          specular: float = typer.Option(0.0, help="weak specular sheen strength (0 = off)"),
+          vignetting: bool = typer.Option(False, "--vignetting", help="lens vignetting"),
+          static: bool = typer.Option(False, "--static",
+                                      help="neutral face, no blinks, head still: frames differ by sensor noise only")):
     """Render a synthetic LightStage capture, its calibration session and ground truth."""
     from fixtures.synth import synthesize  # noqa: PLC0415
 
     summary = synthesize(out, frames=frames, scale=scale, cameras=cameras, seed=seed, audio=audio,
-                         texture_size=texture_size)
+                         texture_size=texture_size, specular=specular, vignetting=vignetting,
+                         static=static)
     _echo(json.dumps(summary, indent=2, default=str) if summary else str(out))
 
 

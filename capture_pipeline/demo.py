@@ -14,6 +14,24 @@ from pathlib import Path
 
 #: Small but convincing: the full 24-camera dome at 1/8 of 4096x3000, half a second.
 DEMO_SYNTH = dict(frames=30, scale=0.125, cameras=24, seed=7, texture_size=1024)
+#: At 1/8 scale (512x375 views) a 1024 texture has about one texel per camera pixel on
+#: the skin: more texels would only interpolate.
+DEMO_STAGES = {"texture": {"resolution": 1024, "geometry_resolution": 1024}}
+
+
+def _progress_lines(every_s: float = 5.0):
+    """A ``progress(step, done, total)`` callback that logs a line at most every few seconds."""
+    import time  # noqa: PLC0415
+
+    last = {"t": 0.0, "step": None}
+
+    def report(step: str, done: int, total: int) -> None:
+        now = time.monotonic()
+        if step != last["step"] or done == total or now - last["t"] >= every_s:
+            logging.info("[demo] rendering %s %d/%d", step, done, total)
+            last.update(t=now, step=step)
+
+    return report
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,11 +57,12 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out).absolute()
     params = dict(DEMO_SYNTH, frames=args.frames, audio=str(speech_wav()))
     print(f"[demo] synthetic capture {params} (cached by content)")
-    data = cached_synth(**params)
+    data = cached_synth(progress=_progress_lines(), **params)
     (out).mkdir(parents=True, exist_ok=True)
     wsmod.init(out, rigs={"rig01": {"session": str(data / "session")}},
                subjects={"subj01": {"capture": str(data / "capture"), "rig": "rig01",
-                                    "meshes": str(data / "gt" / "meshes")}}, force=True)
+                                    "meshes": str(data / "gt" / "meshes")}},
+               stages=DEMO_STAGES, force=True)
     try:
         ws = wsmod.load(out)
         ex = make_executor(args.executor)

@@ -70,6 +70,8 @@ def project(P: np.ndarray, cam: RigCamera) -> tuple[np.ndarray, np.ndarray]:
     Points at or behind the camera plane get NaN pixels (their depth is still returned).
     """
     P = np.asarray(P, dtype=np.float32)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise ValueError(f"project: points must have shape (N, 3), got {P.shape}")
     R = cam.R.astype(np.float32)
     t = cam.t.astype(np.float32)
     X, Y, Z = P[:, 0].copy(), P[:, 1].copy(), P[:, 2].copy()  # contiguous columns
@@ -98,6 +100,9 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals ``(V, 3)`` float32 (outward for CCW faces)."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"vertex_normals: expected vertices (V, 3) and faces (F, 3), got "
+                         f"{v.shape} and {f.shape}")
     fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
     n = np.zeros_like(v)
     for k in range(3):

@@ -18,7 +18,6 @@ functions); perspective-correct depth by interpolating ``1/z`` in screen space.
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 #: Candidate pixels evaluated per batch; bounds temporary memory (~40 bytes each).
 _BATCH = 1 << 22
@@ -95,6 +94,17 @@ def _barycentric(coef: np.ndarray, tid: np.ndarray, px: np.ndarray, py: np.ndarr
     return l0, l1, l2, inside
 
 
+def _check(xy: np.ndarray, faces: np.ndarray, width: int, height: int, what: str) -> None:
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise ValueError(f"{what}: xy must have shape (N, 2), got {xy.shape}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"{what}: faces must have shape (F, 3), got {faces.shape}")
+    if faces.size and (faces.min() < 0 or faces.max() >= len(xy)):
+        raise ValueError(f"{what}: faces index vertices outside 0..{len(xy) - 1}")
+    if int(width) < 1 or int(height) < 1:
+        raise ValueError(f"{what}: width and height must be >= 1, got {width}x{height}")
+
+
 def rasterize_ids(xy: np.ndarray, faces: np.ndarray, width: int, height: int
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Rasterise a non-overlapping 2-D triangulation (a UV layout).
@@ -104,8 +114,11 @@ def rasterize_ids(xy: np.ndarray, faces: np.ndarray, width: int, height: int
     third is ``1 - b0 - b1``).  Where triangles overlap (e.g. the ICT eyeballs' UVs lie
     over the face tile), the one with the lowest index wins (deterministic).
     """
+    import torch
+
     xy = np.asarray(xy, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
+    _check(xy, faces, width, height, "rasterize_ids")
     tri_xy = xy[faces]
     coef = _edge_coefficients(tri_xy)
     big = np.iinfo(np.int32).max
@@ -137,9 +150,14 @@ def depth_buffer(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, width: int, h
     NaN pixel) are dropped.  Returns ``(H, W) float32`` depth with ``inf`` where the
     mesh does not cover the pixel centre.
     """
+    import torch
+
     xy = np.asarray(xy, dtype=np.float64)
     z = np.asarray(z, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
+    _check(xy, faces, width, height, "depth_buffer")
+    if z.shape != (len(xy),):
+        raise ValueError(f"depth_buffer: z must have shape ({len(xy)},), got {z.shape}")
     good = (z[faces] > 0).all(axis=1) & np.isfinite(xy[faces]).all(axis=(1, 2))
     faces = faces[good]
     tri_xy = xy[faces]

@@ -18,12 +18,33 @@ from .uv import uv_to_pixel
 
 
 def seam_samples(faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray, resolution: int,
-                 per_edge: int = 4, exclude_faces: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(uv_a, uv_b)`` each ``(M, 2)``: the same 3-D seam points seen from both sides."""
+                 per_edge: int = 4, exclude_faces: np.ndarray | None = None,
+                 owner: np.ndarray | None = None, vertices: np.ndarray | None = None,
+                 max_gap_factor: float = 2.0, inset: float = 0.5, return_faces: bool = False
+                 ) -> tuple[np.ndarray, ...]:
+    """``(uv_a, uv_b)`` each ``(M, 2)``: the same 3-D seam points seen from both sides,
+    moved ``inset`` texels into their own triangles.
+
+    ``owner (R, R)`` optional triangle id per texel (-1 outside islands, e.g. a
+    :class:`~capture_pipeline.texel_map.TexelMap`'s ``tri`` scattered): where UV islands
+    overlap (the ICT eyeballs' UVs lie under the face tile), the texture there shows
+    the winning triangle, so pairs whose sample texel is owned by a triangle that shares
+    no UV corner with the seam's own triangle are dropped.
+
+    ``vertices (V, 3)`` optional: on badly stretched UV triangles (slivers at island
+    borders) one texel spans many millimetres of surface, so the texels next to the
+    seam show points far from it and their colours differ for real; seam edges whose
+    triangle on either side has more than ``max_gap_factor`` x the median surface
+    length per UV length are dropped.
+    """
     faces = np.asarray(faces, np.int64)
     face_uvs = np.asarray(face_uvs, np.int64)
     uvs = np.asarray(uvs, np.float64)
+    if faces.ndim != 2 or faces.shape[1] != 3 or face_uvs.shape != faces.shape:
+        raise ValueError(f"seam_samples: faces and face_uvs must both be (F, 3), got "
+                         f"{faces.shape} and {face_uvs.shape}")
+    if uvs.ndim != 2 or uvs.shape[1] != 2:
+        raise ValueError(f"seam_samples: uvs must be (T, 2), got {uvs.shape}")
     F = len(faces)
     keep = np.ones(F, bool) if exclude_faces is None else ~np.asarray(exclude_faces, bool)
     fid = np.repeat(np.arange(F), 3)
@@ -45,7 +66,7 @@ def seam_samples(faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray, resol
     seam = (tlo[e1] != tlo[e2]) | (thi[e1] != thi[e2])
     e1, e2 = e1[seam], e2[seam]
     t = (np.arange(per_edge) + 0.5) / per_edge
-    half = 0.5 / resolution
+    half = float(inset) / resolution
 
     def side(e):
         p0, p1, po = uvs[tlo[e]], uvs[thi[e]], uvs[opp[e]]
@@ -54,7 +75,42 @@ def seam_samples(faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray, resol
         inward /= np.maximum(np.linalg.norm(inward, axis=2, keepdims=True), 1e-12)
         return (pts + half * inward).reshape(-1, 2)
 
-    return side(e1), side(e2)
+    ua, ub = side(e1), side(e2)
+    if vertices is not None and len(ua):
+        X = np.asarray(vertices, np.float64)[faces]
+        T = uvs[face_uvs]
+        a3 = np.linalg.norm(np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]), axis=1)
+        a2 = np.abs((T[:, 1, 0] - T[:, 0, 0]) * (T[:, 2, 1] - T[:, 0, 1])
+                    - (T[:, 2, 0] - T[:, 0, 0]) * (T[:, 1, 1] - T[:, 0, 1]))
+        stretch = np.sqrt(a3 / np.maximum(a2, 1e-30))          # mm per UV unit
+        lim = max_gap_factor * np.median(stretch[keep & (a2 > 0)])
+        ok = np.repeat((stretch[fid[e1]] <= lim) & (stretch[fid[e2]] <= lim), per_edge)
+        ua, ub = ua[ok], ub[ok]
+        e1, e2 = np.repeat(e1, per_edge)[ok], np.repeat(e2, per_edge)[ok]
+        rep = 1
+    else:
+        rep = per_edge
+    fa, fb = np.repeat(fid[e1], rep), np.repeat(fid[e2], rep)
+    if owner is not None:
+        owner = np.asarray(owner)
+        if owner.shape != (resolution, resolution):
+            raise ValueError(f"seam_samples: owner must be ({resolution}, {resolution}), got {owner.shape}")
+        ok = _owned(ua, fa, owner, face_uvs) & _owned(ub, fb, owner, face_uvs)
+        ua, ub, fa, fb = ua[ok], ub[ok], fa[ok], fb[ok]
+    if return_faces:
+        return ua, ub, fa, fb
+    return ua, ub
+
+
+def _owned(u: np.ndarray, f: np.ndarray, owner: np.ndarray, face_uvs: np.ndarray) -> np.ndarray:
+    """True where the texel nearest to UV ``u`` belongs to triangle ``f`` or to a triangle
+    sharing a UV corner with it (same island, not an overlapping one)."""
+    R = owner.shape[0]
+    px = np.clip(np.rint(uv_to_pixel(u, R, R)).astype(np.int64), 0, R - 1)
+    own = owner[px[:, 1], px[:, 0]]
+    mine = face_uvs[f]
+    theirs = face_uvs[np.maximum(own, 0)]
+    return (own >= 0) & (mine[:, :, None] == theirs[:, None, :]).any(axis=(1, 2))
 
 
 def seam_step(texture: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray,
@@ -87,3 +143,95 @@ def interior_step(texture: np.ndarray, inside: np.ndarray) -> float:
 def psnr(a: np.ndarray, b: np.ndarray, peak: float = 1.0) -> float:
     mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
     return float("inf") if mse == 0 else 10.0 * np.log10(peak * peak / mse)
+
+
+def masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray, peak: float = 1.0) -> float:
+    """PSNR (dB) of ``(H, W, C)`` images over the texels where ``mask (H, W)`` is True."""
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    mask = np.asarray(mask, bool)
+    if a.shape != b.shape or a.shape[:2] != mask.shape:
+        raise ValueError(f"masked_psnr: shapes {a.shape}, {b.shape} and mask {mask.shape} differ")
+    if not mask.any():
+        raise ValueError("masked_psnr: empty mask")
+    mse = float(np.mean((a[mask] - b[mask]) ** 2))
+    return float("inf") if mse == 0 else 10.0 * np.log10(peak * peak / mse)
+
+
+def ssim_map(a: np.ndarray, b: np.ndarray, data_range: float = 1.0, sigma: float = 1.5
+             ) -> np.ndarray:
+    """Per-texel SSIM ``(H, W)`` (mean over channels) of ``(H, W[, C])`` images.
+
+    Wang, Bovik, Sheikh & Simoncelli, "Image quality assessment: from error visibility to
+    structural similarity", IEEE TIP 2004: Gaussian window sigma 1.5 (11 taps),
+    ``C1 = (0.01 L)^2``, ``C2 = (0.03 L)^2``.
+    """
+    import cv2
+
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim not in (2, 3):
+        raise ValueError(f"ssim_map: expected two (H, W[, C]) images of one shape, got {a.shape}, {b.shape}")
+
+    def blur(x):
+        return cv2.GaussianBlur(x, (11, 11), sigma, borderType=cv2.BORDER_REFLECT)
+
+    c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
+    ma, mb = blur(a), blur(b)
+    va = blur(a * a) - ma * ma
+    vb = blur(b * b) - mb * mb
+    cov = blur(a * b) - ma * mb
+    s = ((2 * ma * mb + c1) * (2 * cov + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2))
+    return s.mean(axis=2) if s.ndim == 3 else s
+
+
+def masked_ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray, data_range: float = 1.0) -> float:
+    """Mean SSIM over the texels where ``mask`` is True (windows centred there; the
+    images should be defined, e.g. gutter-filled, a few texels around the mask)."""
+    mask = np.asarray(mask, bool)
+    s = ssim_map(a, b, data_range)
+    if s.shape != mask.shape or not mask.any():
+        raise ValueError(f"masked_ssim: mask {mask.shape} must be a non-empty (H, W) of the images")
+    return float(s[mask].mean())
+
+
+def seam_ratio(texture: np.ndarray, faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray,
+               owner: np.ndarray | None = None, vertices: np.ndarray | None = None,
+               weight: np.ndarray | None = None, per_edge: int = 4) -> dict:
+    """Seam visibility of a texture ``(R, R, C)`` (row 0 at the top).
+
+    ``seam``: mean absolute step between the two sides of every seam, each sampled half a
+    texel inside its island (so the pair is one texel apart on the surface).  ``near``:
+    the step between neighbouring texels inside the islands *at the same places*: half
+    a texel vs one and a half texels inside, on each side.  A seamless texture has
+    ``seam / near`` about 1 whatever its content (the ICT hairline runs along a seam, so
+    the global :func:`interior_step` would call a sharp hairline a seam).  ``weight``
+    (R, R) drops samples whose weight is below 0.999 (e.g. coverage).  Returns
+    ``{"seam", "near", "ratio", "n"}``.
+    """
+    R = texture.shape[0]
+    img = np.ascontiguousarray(texture, dtype=np.float32)
+    kw = dict(per_edge=per_edge, vertices=vertices, return_faces=True)
+    a0, b0, fa, fb = seam_samples(faces, face_uvs, uvs, R, inset=0.5, **kw)
+    a1, b1, _, _ = seam_samples(faces, face_uvs, uvs, R, inset=1.5, **kw)
+    if owner is not None:
+        fu = np.asarray(face_uvs, np.int64)
+        keep = (_owned(a0, fa, owner, fu) & _owned(b0, fb, owner, fu)
+                & _owned(a1, fa, owner, fu) & _owned(b1, fb, owner, fu))
+        a0, b0, a1, b1 = a0[keep], b0[keep], a1[keep], b1[keep]
+
+    def at(u):
+        return sample(img, uv_to_pixel(u, R, R).astype(np.float32)).reshape(len(u), -1)
+
+    ca0, cb0, ca1, cb1 = at(a0), at(b0), at(a1), at(b1)
+    ok = np.ones(len(a0), bool)
+    if weight is not None:
+        w = np.ascontiguousarray(weight, dtype=np.float32)
+        for u in (a0, b0, a1, b1):
+            ok &= sample(w, uv_to_pixel(u, R, R).astype(np.float32)).reshape(-1) > 0.999
+    if not ok.any():
+        return {"seam": float("nan"), "near": float("nan"), "ratio": float("nan"), "n": 0}
+    seam = float(np.abs(ca0 - cb0)[ok].mean())
+    near = float(0.5 * (np.abs(ca0 - ca1)[ok].mean() + np.abs(cb0 - cb1)[ok].mean()))
+    return {"seam": seam, "near": near, "ratio": seam / near if near > 0 else float("nan"),
+            "n": int(ok.sum())}

@@ -109,6 +109,12 @@ def build_texel_map(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int,
     R = int(resolution)
     uvs = np.asarray(uvs, dtype=np.float64)
     face_uvs = np.asarray(face_uvs, dtype=np.int64)
+    if uvs.ndim != 2 or uvs.shape[1] != 2:
+        raise ValueError(f"build_texel_map: uvs must have shape (T, 2), got {uvs.shape}")
+    if face_uvs.ndim != 2 or face_uvs.shape[1] != 3:
+        raise ValueError(f"build_texel_map: face_uvs must have shape (F, 3), got {face_uvs.shape}")
+    if R < 1 or gutter < 0:
+        raise ValueError(f"build_texel_map: resolution must be >= 1 and gutter >= 0, got {R}, {gutter}")
     xy = uv_to_pixel(uvs, R, R)
     tri_img, bary_img = rasterize_ids(xy, face_uvs, R, R)
     covered = tri_img >= 0
@@ -153,15 +159,23 @@ _MEMO_LOCK = threading.Lock()
 MEMO_SIZE = 3
 
 
-def get_texel_map(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int, gutter: int = 4
-                  ) -> TexelMap:
-    """:func:`build_texel_map`, memoised in-process by :func:`layout_digest`."""
+def get_texel_map(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int, gutter: int = 4,
+                  store=None) -> TexelMap:
+    """:func:`build_texel_map`, memoised in-process by :func:`layout_digest` and, with a
+    ``store`` (:class:`capture_pipeline.store.Store`), kept there content-addressed: the
+    action key ``layout_digest`` names an artifact (schema ``texel_map``) whose member
+    ``texel_map.npz`` is the serialised map, so every process, frame and subject with
+    this layout reads it instead of rebuilding it (a miss, e.g. after GC, rebuilds)."""
     key = layout_digest(uvs, face_uvs, resolution, gutter)
     with _MEMO_LOCK:
         if key in _MEMO:
             _MEMO.move_to_end(key)
             return _MEMO[key]
-    tm = build_texel_map(uvs, face_uvs, resolution, gutter)
+    tm = _from_store(store, key) if store is not None else None
+    if tm is None:
+        tm = build_texel_map(uvs, face_uvs, resolution, gutter)
+        if store is not None:
+            _to_store(store, key, tm)
     with _MEMO_LOCK:
         _MEMO[key] = tm
         while len(_MEMO) > MEMO_SIZE:
@@ -169,11 +183,47 @@ def get_texel_map(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int, gutter
     return tm
 
 
+def _from_store(store, key: str) -> "TexelMap | None":
+    aid = store.lookup_action(key)
+    if aid is None:
+        return None
+    try:
+        tm = TexelMap.from_bytes(store.view(aid).bytes("texel_map.npz"))
+    except Exception:  # a damaged entry is a miss: rebuild and overwrite
+        return None
+    return tm if tm.digest == key else None
+
+
+def _to_store(store, key: str, tm: TexelMap) -> None:
+    data = tm.to_bytes()
+    d = store.put_blob(data)
+    aid = store.put_manifest({
+        "schema": "texel_map", "schema_version": 1,
+        "attrs": {"resolution": tm.resolution, "gutter": tm.gutter, "n_texels": tm.n,
+                  "layout_digest": key},
+        "members": {"texel_map.npz": {"kind": "file", "digest": d, "size": len(data),
+                                      "media_type": "application/x-npz"}}})
+    store.record_action(key, aid)
+
+
+def stored_digest(store, key: str) -> "tuple[str, int] | None":
+    """``(blob digest, size)`` of the stored texel map for ``key``, if present."""
+    aid = store.lookup_action(key) if store is not None else None
+    if aid is None:
+        return None
+    e = store.get_manifest(aid)["members"]["texel_map.npz"]
+    return e["digest"], int(e["size"])
+
+
 def interpolate(tm: TexelMap, corner_values: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Barycentric interpolation of per-vertex values ``(V, C)`` at every listed texel,
     using the triangles' vertex indices ``faces (F, 3)`` -> ``(N, C)`` float32."""
     vals = np.asarray(corner_values, dtype=np.float32)
-    f = np.asarray(faces)[tm.tri]
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or vals.ndim != 2:
+        raise ValueError(f"interpolate: expected values (V, C) and faces (F, 3), got {vals.shape} "
+                         f"and {faces.shape}")
+    f = faces[tm.tri]
     b0 = tm.bary[:, :1]
     b1 = tm.bary[:, 1:2]
     v0, v1, v2 = vals[f[:, 0]], vals[f[:, 1]], vals[f[:, 2]]

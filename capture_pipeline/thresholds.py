@@ -37,6 +37,30 @@ CALIB_DE_REFERENCE_MAX = 1.5
 CALIB_DE_BETWEEN_MAX = 1.0
 #: Minimum fraction of a camera's board images that must give a usable detection.
 CALIB_MIN_DETECTION_FRACTION = 0.3
+# Acceptance on the synthetic 24-camera rig at 1/4 scale, noise on (issue 4 "Must show";
+# tests/calib/test_synthetic_rig.py).  The simulator's sensor noise and 2x2 supersampled
+# board rendering leave sub-pixel detectors ~0.1-0.2 px of corner noise, so:
+#: RMS reprojection error of every camera (px): what corner noise alone leaves.
+CALIB_SYNTH_RMS_MAX_PX = 0.3
+#: Camera centre error after removing the gauge by a rigid transform (mm; no scale: the
+#: board's square size makes the solution metric).  1 mm at ~1 m is 1/1000 of the range.
+CALIB_SYNTH_CENTRE_MAX_MM = 1.0
+#: Camera orientation error after the same alignment (deg); 0.02 deg is ~0.3 px at the
+#: rig's ~1000 px focal length at 1/4 scale.
+CALIB_SYNTH_ANGLE_MAX_DEG = 0.02
+#: Relative focal length error (fx and fy): 0.1 %.
+CALIB_SYNTH_FOCAL_REL_MAX = 1e-3
+#: Distortion: worst pixel displacement over the image between the estimated and the
+#: true distortion (same K), < 0.2 px so that texture sampling does not smear.
+CALIB_SYNTH_DISTORTION_MAX_PX = 0.2
+# Real data (OpenCV's samples left01..14; tests/calib/test_realdata.py, issue 4):
+#: fx, fy against OpenCV's published calibration: 0.5 % (its own run-to-run spread with
+#: other corner refinements is ~0.4 %, see test_published_focal_is_pulled_up_by_left02).
+CALIB_REAL_FOCAL_REL_MAX = 5e-3
+#: cx, cy against the published values (px).
+CALIB_REAL_PRINCIPAL_MAX_PX = 2.0
+#: Reprojection RMS on left01..14 (px); OpenCV's own sample reports 0.39 px.
+CALIB_REAL_RMS_MAX_PX = 0.45
 
 # ---------------------------------------------------------------- texture
 # (filled by stages/texture.py: PSNR/SSIM, seam, flicker thresholds)

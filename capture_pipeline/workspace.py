@@ -172,14 +172,14 @@ store = "store"        # or s3://bucket/prefix
 executor = "process"   # serial | process | dask
 workers = 0            # 0 = all cores
 
-{rigs}{subjects}# [stages.texture]
-# resolution = 2048
-"""
+{rigs}{subjects}{stages}"""
 
 
 def init(root: str | os.PathLike, rigs: dict[str, dict] | None = None,
-         subjects: dict[str, dict] | None = None, force: bool = False) -> Path:
-    """Create ``root/workspace.toml`` (refusing to overwrite unless ``force``)."""
+         subjects: dict[str, dict] | None = None, force: bool = False,
+         stages: dict[str, dict] | None = None) -> Path:
+    """Create ``root/workspace.toml`` (refusing to overwrite unless ``force``); ``stages``
+    gives per-stage config overrides (``{"texture": {"resolution": 1024}}``)."""
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     p = root / FILENAME
@@ -200,5 +200,19 @@ def init(root: str | os.PathLike, rigs: dict[str, dict] | None = None,
     if not subjects:
         stxt = ('# [subjects.subj01]\n# capture = "path/to/capture"\n# rig = "rig01"\n'
                 '# meshes = "path/to/meshes"\n\n')
-    p.write_text(TEMPLATE.format(rigs=rtxt, subjects=stxt))
+    def val(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(v)
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return q(v)
+
+    gtxt = ""
+    for name, t in (stages or {}).items():
+        gtxt += f"[stages.{name}]\n" + "".join(f"{k} = {val(v)}\n" for k, v in t.items()) + "\n"
+    if not stages:
+        gtxt = "# [stages.texture]\n# resolution = 2048\n"
+    p.write_text(TEMPLATE.format(rigs=rtxt, subjects=stxt, stages=gtxt))
     return p

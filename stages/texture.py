@@ -41,11 +41,11 @@ from capture_pipeline.errors import ConfigError, InputError
 from capture_pipeline.projection import RigCamera, parse_rig, project, vertex_normals
 from capture_pipeline.registry import register
 from capture_pipeline.stage import Chunked, Input, Result, Stage, field_doc
-from capture_pipeline.texel_map import TexelMap, get_texel_map, interpolate
+from capture_pipeline.texel_map import TexelMap, get_texel_map, interpolate, stored_digest
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps, point_visibility
 
-VERSION = "1"
+VERSION = "2"
 
 
 @dataclass(frozen=True)
@@ -81,7 +81,10 @@ class Config:
                                      "and dominant-camera maps")
     write_exr: bool = field_doc(True, "write textures/<frame>.exr")
     write_preview: bool = field_doc(True, "write previews/<frame>.png")
-    qa_frame: int = field_doc(0, "frame whose texture, coverage and crops the QA shows")
+    qa_frame: int = field_doc(0, "frame whose texture, coverage and crops the QA shows "
+                                 "(clamped into the textured frame range)")
+    frames: tuple = field_doc((), "frame range [A, B) to texture (B exclusive, 0-based "
+                                  "capture frames); empty: every frame of the mesh sequence")
 
     def __post_init__(self) -> None:
         if not 512 <= self.resolution <= 8192 or not 64 <= self.geometry_resolution <= 8192:
@@ -90,6 +93,10 @@ class Config:
             raise ValueError("band_level must be 0..6 and detail_views >= 1")
         if not 0 < self.grazing_limit_deg < 90 or self.depth_scale <= 0 or self.depth_scale > 1:
             raise ValueError("grazing_limit_deg must be in (0, 90) and depth_scale in (0, 1]")
+        if self.frames and (len(self.frames) != 2 or not all(isinstance(v, int) for v in self.frames)
+                            or not 0 <= self.frames[0] < self.frames[1]):
+            raise ValueError(f"frames must be empty or [A, B] with integers 0 <= A < B, "
+                             f"got {list(self.frames)}")
 
 
 # ---------------------------------------------------------------- the per-frame maths
@@ -108,16 +115,17 @@ class FrameTexture:
     timings: dict
 
 
-def texel_maps(uvs, face_uvs, cfg: Config) -> tuple[TexelMap, TexelMap]:
-    """The full-resolution map and the geometry-grid map (memoised per layout)."""
+def texel_maps(uvs, face_uvs, cfg: Config, store=None) -> tuple[TexelMap, TexelMap]:
+    """The full-resolution map and the geometry-grid map (memoised per layout in the
+    process and, given the ``store``, content-addressed there)."""
     R = cfg.resolution
     G = min(R, cfg.geometry_resolution)
-    tm = get_texel_map(uvs, face_uvs, R, cfg.gutter)
+    tm = get_texel_map(uvs, face_uvs, R, cfg.gutter, store=store)
     if G == R:
         return tm, tm
     # enough coarse gutter to cover the fine gutter plus the bilinear footprint
     g_gut = int(math.ceil(cfg.gutter * G / R)) + 2
-    return tm, get_texel_map(uvs, face_uvs, G, g_gut)
+    return tm, get_texel_map(uvs, face_uvs, G, g_gut, store=store)
 
 
 def _coarse_coords(tm: TexelMap, G: int, which: np.ndarray) -> np.ndarray:
@@ -129,7 +137,7 @@ def _coarse_coords(tm: TexelMap, G: int, which: np.ndarray) -> np.ndarray:
 
 def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
                   face_uvs: np.ndarray, cams: list[RigCamera], read, cfg: Config,
-                  ) -> FrameTexture:
+                  store=None) -> FrameTexture:
     """Texture one frame.
 
     ``vertices (V, 3)`` mm, ``faces (F, 3)``, packed ``uvs (T, 2)``, ``face_uvs (F, 3)``;
@@ -138,7 +146,7 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
     """
     timings = {"visibility": 0.0, "decode": 0.0, "sampling": 0.0, "blending": 0.0}
     t0 = time.perf_counter()
-    tm, gm = texel_maps(uvs, face_uvs, cfg)
+    tm, gm = texel_maps(uvs, face_uvs, cfg, store)
     timings["texel_map"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     R, G = tm.resolution, gm.resolution
@@ -341,14 +349,30 @@ class MeshSequence:
         self.faces = view.array("faces.npy").astype(np.int64)
         self.uvs = view.array("uvs.npy").astype(np.float32)
         self.face_uvs = view.array("face_uvs.npy").astype(np.int64)
+        self.n_vertices = int(a.get("n_vertices", int(self.faces.max()) + 1))
         self._cache: tuple[int, np.ndarray] | None = None
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3 or self.face_uvs.shape != self.faces.shape:
+            raise InputError(f"meshes: faces {self.faces.shape} and face_uvs {self.face_uvs.shape} "
+                             "must both be (F, 3) triangles")
+        if self.uvs.ndim != 2 or self.uvs.shape[1] != 2 or self.face_uvs.max() >= len(self.uvs):
+            raise InputError(f"meshes: uvs {self.uvs.shape} must be (T, 2) with T > every face_uvs index")
+        if self.uvs.min() < -1e-6 or self.uvs.max() > 1 + 1e-6:
+            raise InputError("meshes: uvs must be packed into [0, 1]^2 (see capture_pipeline.uv.pack_udim)")
+        if self.faces.max() >= self.n_vertices:
+            raise InputError(f"meshes: faces index vertex {int(self.faces.max())} but the sequence "
+                             f"has {self.n_vertices} vertices per frame")
 
     def vertices(self, frame: int) -> np.ndarray:
         if not 0 <= frame < self.n_frames:
             raise InputError(f"meshes: frame {frame} outside 0..{self.n_frames - 1}")
         start = frame // self.chunk_frames * self.chunk_frames
         if self._cache is None or self._cache[0] != start:
-            self._cache = (start, self.view.array(f"vertices/{start:06d}.npy"))
+            v = self.view.array(f"vertices/{start:06d}.npy")
+            if v.ndim != 3 or v.shape[1:] != (self.n_vertices, 3):
+                raise InputError(f"meshes: frames {start}..{start + len(v) - 1} have vertices of shape "
+                                 f"{v.shape[1:]}, expected ({self.n_vertices}, 3): every frame must "
+                                 "be in the topology of the sequence's faces")
+            self._cache = (start, v)
         return self._cache[1][frame - start]
 
 
@@ -377,19 +401,36 @@ def _cameras(inputs, cfg: Config, reader) -> list[RigCamera]:
     return out
 
 
-def _n_frames(inputs, cfg: Config) -> int:
+def frame_range(inputs, cfg: Config) -> tuple[int, int]:
+    """The frames ``[A, B)`` this run textures: ``cfg.frames`` checked against the mesh
+    sequence and the capture, or all of the mesh sequence's frames."""
     from capture_pipeline.frames import FrameReader
 
     n_mesh = int(inputs["meshes"].attrs["n_frames"])
     n_cap = FrameReader(inputs["ingest"]).n_frames
     if n_mesh > n_cap:
         raise InputError(f"meshes: {n_mesh} frames but the capture has only {n_cap}")
-    return n_mesh
+    if not cfg.frames:
+        return 0, n_mesh
+    a, b = (int(v) for v in cfg.frames)
+    if b > n_mesh:
+        raise ConfigError(f"texture.frames: [{a}, {b}) reaches past the last frame: the "
+                          f"mesh sequence has frames 0..{n_mesh - 1} (B is exclusive, at most {n_mesh})")
+    return a, b
 
 
-def run_chunk(inputs, cfg: Config, frames: range) -> Result:
+def _n_frames(inputs, cfg: Config) -> int:
+    a, b = frame_range(inputs, cfg)
+    return b - a
+
+
+def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
+    """Texture one chunk; ``chunk`` counts from the range's first frame (the runner
+    chunks ``0.._n_frames``), members are named by capture frame number."""
     from capture_pipeline.frames import FrameReader
 
+    a, _ = frame_range(inputs, cfg)
+    frames = range(a + chunk.start, a + chunk.stop)
     reader = FrameReader(inputs["ingest"])
     cams = _cameras(inputs, cfg, reader)
     ms = MeshSequence(inputs["meshes"])
@@ -398,14 +439,15 @@ def run_chunk(inputs, cfg: Config, frames: range) -> Result:
     stats, doms = [], []
     fsum = fsq = None
     timings = []
-    tm, _ = texel_maps(ms.uvs, ms.face_uvs, cfg)
+    store = getattr(inputs["meshes"], "store", None)
+    tm, _ = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
     island = tm.scatter(np.ones(tm.n, bool), fill=False)
     for f in frames:
         avail = [c for c in cams if reader.available(c.id, f)]
         if not avail:
             raise InputError(f"frame {f}: no camera has this frame")
         ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail,
-                           lambda cid, f=f: reader.read(cid, f), cfg)
+                           lambda cid, f=f: reader.read(cid, f), cfg, store)
         t0 = time.perf_counter()
         rgba = dense_rgba(tm, ft)
         if cfg.write_exr:
@@ -435,14 +477,19 @@ def run_chunk(inputs, cfg: Config, frames: range) -> Result:
 
 def finalize(inputs, cfg: Config, chunks: list) -> Result:
     from capture_pipeline.exchange.images import decode_image, encode_png, to_srgb8
-    from capture_pipeline.seams import interior_step, seam_samples, seam_step
+    from capture_pipeline.seams import interior_step, seam_ratio
     from capture_pipeline.thresholds import TEXTURE_MIN_OBSERVED, TEXTURE_SEAM_RATIO_MAX
 
     ms = MeshSequence(inputs["meshes"])
     res = Result(schema="texture")
     n = sum(len(c.array(m)) for c in chunks for m in c.members() if m.startswith("stats/"))
-    qa = min(max(cfg.qa_frame, 0), n - 1)
-    tm, _ = texel_maps(ms.uvs, ms.face_uvs, cfg)
+    first, last = frame_range(inputs, cfg)
+    qa = min(max(cfg.qa_frame, first), last - 1)
+    store = getattr(inputs["meshes"], "store", None)
+    tm, _ = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
+    stored = stored_digest(store, tm.digest)
+    if stored is not None:  # keep the shared texel map alive (GC) and visible in provenance
+        res.ref("texel_map.npz", *stored)
     R = tm.resolution
     island = tm.scatter(tm.inside, fill=False)
     # per-frame stats and flicker over the sequence
@@ -487,12 +534,17 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
                caption="camera with the largest weight per texel (QA frame); black = unseen")
     if exr is not None:
         tex = decode_image(exr, ".exr", f"textures/{qa:06d}.exr")
-        a, b = seam_samples(ms.faces, ms.face_uvs, ms.uvs, R)
-        s_seam = seam_step(tex[:, :, :3], a, b, weight=tex[:, :, 3])
+        owner = tm.scatter(np.where(tm.inside, tm.tri, -1), fill=-1)
+        sr = seam_ratio(tex[:, :, :3], ms.faces, ms.face_uvs, ms.uvs, owner=owner,
+                        vertices=ms.vertices(qa), weight=tex[:, :, 3])
+        res.metric("seam_ratio", sr["ratio"], threshold=TEXTURE_SEAM_RATIO_MAX,
+                   label="mean colour step across UV seams / between neighbouring texels "
+                         "inside the islands at the seams (fully covered texels, QA frame)",
+                   headline=True)
+        res.metric("seam_step", sr["seam"], unit="linear", label="mean colour step across UV seams")
         s_in = interior_step(tex[:, :, :3], island & (tex[:, :, 3] > 0.999))
-        res.metric("seam_ratio", s_seam / s_in if s_in > 0 else float("nan"),
-                   threshold=TEXTURE_SEAM_RATIO_MAX, label="mean colour step across UV seams / "
-                   "between neighbouring texels inside islands", headline=True)
+        res.metric("interior_step", s_in, unit="linear",
+                   label="mean step between neighbouring fully covered texels (all islands)")
         for name, (u, v) in CROPS.items():
             res.figure(f"crop_{name}", encode_png(to_srgb8(_crop(tex, u, v, 256))),
                        caption=f"100% crop ({name}) of frame {qa}")

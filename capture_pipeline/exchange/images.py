@@ -12,8 +12,8 @@ toe below 0.0031308 / 0.04045).
 
 from __future__ import annotations
 
+import io
 import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -115,69 +115,80 @@ def write_jpeg(path: PathLike, arr: np.ndarray, quality: int = 95) -> bytes:
 
 
 # ---------------------------------------------------------------- EXR
+# Through the OpenEXR python bindings (v3 API: ``OpenEXR.File(header, channels)``), in
+# memory (BytesIO): no temporary files.  (OpenImageIO, used before, is a nanobind
+# module that reports "nanobind: leaked N instances" at interpreter exit.)
 
-def write_exr(path: PathLike | None, arr: np.ndarray, pixel_type: str = "half") -> bytes:
-    """Write a float RGB(A)/grey array as a tiled (64x64) ZIP-compressed EXR.
+_EXR_CHANNELS = {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
 
-    ``pixel_type`` is ``"half"`` or ``"float"``.  With ``path=None`` nothing is kept on
-    disk (OpenImageIO needs a file, so a temporary one is used); the bytes are returned
-    either way.
+
+def encode_exr(arr: np.ndarray, pixel_type: str = "half") -> bytes:
+    """Float RGB(A)/grey array -> bytes of a tiled (64x64, one level) ZIP-compressed EXR.
+
+    Channels ``Y`` (grey), ``R G B`` or ``R G B A``; ``pixel_type`` ``"half"`` or
+    ``"float"``.  The header holds only the required attributes (no ``DateTime``,
+    no software name), so equal arrays give equal bytes.
     """
-    import OpenImageIO as oiio
+    import OpenEXR  # noqa: PLC0415
 
     arr = _check_image(arr, "write_exr")
     if pixel_type not in ("half", "float"):
         raise ValueError(f"write_exr: pixel_type must be 'half' or 'float', got {pixel_type!r}")
-    a = np.ascontiguousarray(arr, dtype=np.float32)
+    a = np.asarray(arr, dtype=np.float32)
     if a.ndim == 2:
         a = a[:, :, None]
-    h, w, c = a.shape
-    if path is None:
-        fd, tmp = tempfile.mkstemp(suffix=".exr")
-        os.close(fd)
-        target = tmp
-    else:
-        tmp = None
-        target = os.fspath(path)
+    dt = np.float16 if pixel_type == "half" else np.float32
+    chans = {name: np.ascontiguousarray(a[:, :, i], dtype=dt)
+             for i, name in enumerate(_EXR_CHANNELS[a.shape[2]])}
+    tiles = OpenEXR.TileDescription()
+    tiles.xSize = tiles.ySize = 64
+    tiles.mode = OpenEXR.ONE_LEVEL
+    tiles.roundingMode = OpenEXR.ROUND_DOWN
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.tiledimage, "tiles": tiles}
+    buf = io.BytesIO()
+    OpenEXR.File(header, chans).write(buf)
+    return buf.getvalue()
+
+
+def write_exr(path: PathLike | None, arr: np.ndarray, pixel_type: str = "half") -> bytes:
+    """Write a float RGB(A)/grey array as a tiled (64x64) ZIP-compressed EXR
+    (:func:`encode_exr`); with ``path=None`` nothing is written.  Returns the bytes."""
+    data = encode_exr(arr, pixel_type)
+    if path is not None:
+        Path(path).write_bytes(data)
+    return data
+
+
+def decode_exr(data: bytes, name: str = "<bytes>") -> np.ndarray:
+    """EXR bytes -> ``(H, W, C)`` float32: ``R G B (A)`` in that order when present, a
+    single channel as is, else all channels in name order.  ``name`` is for errors."""
+    import OpenEXR  # noqa: PLC0415
+
     try:
-        spec = oiio.ImageSpec(w, h, c, pixel_type)
-        spec.attribute("compression", "zip")
-        spec.tile_width = spec.tile_height = 64
-        spec.attribute("DateTime", "")  # an empty value removes it: no timestamp in the file
-        if c == 4:
-            spec.channelnames = ("R", "G", "B", "A")
-        elif c == 1:
-            spec.channelnames = ("Y",)
-        out = oiio.ImageOutput.create(target)
-        if out is None or not out.open(target, spec):
-            raise ValueError(f"write_exr: cannot open {target} for writing: {oiio.geterror()}")
-        ok = out.write_image(a)
-        out.close()
-        if not ok:
-            raise ValueError(f"write_exr: writing {target} failed: {oiio.geterror()}")
-        return Path(target).read_bytes()
-    finally:
-        if tmp is not None:
-            os.unlink(tmp)
+        f = OpenEXR.File(io.BytesIO(data), separate_channels=True)
+        chans = f.channels()
+    except (RuntimeError, ValueError, TypeError) as e:
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise InputError(f"{name}: not a readable EXR file ({msg})") from None
+    if not chans:
+        raise InputError(f"{name}: EXR file has no channels")
+    names = sorted(chans)
+    if {"R", "G", "B"} <= set(names):
+        names = ["R", "G", "B"] + (["A"] if "A" in chans else [])
+    planes = [np.asarray(chans[n].pixels) for n in names]
+    if any(p.shape != planes[0].shape or p.ndim != 2 for p in planes):
+        raise InputError(f"{name}: EXR channels {names} are subsampled or of unequal size")
+    return np.stack(planes, axis=-1).astype(np.float32)
 
 
 def read_exr(path: PathLike) -> np.ndarray:
-    """Read an EXR file -> ``(H, W, C)`` float32 (C as stored)."""
-    import OpenImageIO as oiio
-
-    inp = oiio.ImageInput.open(os.fspath(path))
-    if inp is None:
-        raise InputError(f"{path}: not a readable EXR file ({oiio.geterror()})")
+    """Read an EXR file -> ``(H, W, C)`` float32 (see :func:`decode_exr`)."""
+    p = Path(path)
     try:
-        arr = inp.read_image("float")
-    finally:
-        inp.close()
-    if arr is None:
-        raise InputError(f"{path}: EXR pixel data could not be read")
-    arr = np.asarray(arr, dtype=np.float32)
-    if arr.ndim == 2:
-        arr = arr[:, :, None]
-    return arr
+        data = p.read_bytes()
+    except OSError as e:
+        raise InputError(f"{p}: cannot read EXR file ({e.strerror})") from None
+    return decode_exr(data, str(p))
 
 
 # ---------------------------------------------------------------- generic
@@ -192,13 +203,7 @@ def decode_image(data: bytes, ext: str, name: str = "<bytes>") -> np.ndarray:
     if ext not in _EXTS:
         raise InputError(f"{name}: unsupported image type {ext!r}, expected one of {_EXTS}")
     if ext == ".exr":
-        fd, tmp = tempfile.mkstemp(suffix=".exr")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-            return read_exr(tmp)
-        finally:
-            os.unlink(tmp)
+        return decode_exr(data, name)
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"{name}: not a decodable {ext} image")

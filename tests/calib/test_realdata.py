@@ -17,6 +17,7 @@ from calib import colour as col
 from calib.intrinsics import calibrate_intrinsics
 from calib.stage import Config, calibrate_session, run
 from calib.targets import BoardSpec, detect
+from capture_pipeline import thresholds as TH
 from capture_pipeline.testing import DirFolder
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "realdata" / "opencv_samples"
@@ -34,15 +35,19 @@ def stereo_pairs():
     return list(zip(names[0::2], names[1::2]))
 
 
-def make_session(tmp: Path, sides=("left", "right")) -> Path:
-    """A calibration session folder over the stereo pairs (pose k = pair k)."""
+def make_session(tmp: Path, sides=("left", "right"), copies: dict | None = None) -> Path:
+    """A calibration session folder over the stereo pairs (pose k = pair k).  ``copies``
+    adds cameras whose images are another side's (``{"left_b": "left"}``): a second
+    camera at the same place, so that a board pose has three views."""
+    copies = copies or {}
     for k, pair in enumerate(stereo_pairs()):
         for side, name in zip(("left", "right"), pair):
-            if side in sides:
-                (tmp / "charuco" / side).mkdir(parents=True, exist_ok=True)
-                shutil.copy(DATA / name, tmp / "charuco" / side / f"{k:06d}.jpg")
+            targets = ([side] if side in sides else []) + [c for c, src in copies.items() if src == side]
+            for cam in targets:
+                (tmp / "charuco" / cam).mkdir(parents=True, exist_ok=True)
+                shutil.copy(DATA / name, tmp / "charuco" / cam / f"{k:06d}.jpg")
     (tmp / "session.json").write_text(json.dumps({
-        "format": "lightstage-calibration-session", "format_version": 1, "cameras": list(sides),
+        "format": "lightstage-calibration-session", "format_version": 1, "cameras": list(sides) + list(copies),
         "resolution": [640, 480], "transfer": "srgb", "bit_depth": 8, "board": CHESS.to_json()}))
     return tmp
 
@@ -53,10 +58,11 @@ def test_left_intrinsics_match_opencv_published(tmp_path):
     rig, sol, ex = calibrate_session(DirFolder(make_session(tmp_path, ("left",))), Config(cross_validate=False))
     K = np.array(rig["cameras"]["left"]["K"])
     assert len(ex["dets"][0]) == 13 and not ex["rejected"]
-    assert abs(K[0, 0] / K_pub[0, 0] - 1) < 0.005
-    assert abs(K[1, 1] / K_pub[1, 1] - 1) < 0.005
-    assert abs(K[0, 2] - K_pub[0, 2]) < 2.0 and abs(K[1, 2] - K_pub[1, 2]) < 2.0
-    assert rig["cameras"]["left"]["rms_px"] <= 0.45
+    assert abs(K[0, 0] / K_pub[0, 0] - 1) < TH.CALIB_REAL_FOCAL_REL_MAX
+    assert abs(K[1, 1] / K_pub[1, 1] - 1) < TH.CALIB_REAL_FOCAL_REL_MAX
+    assert abs(K[0, 2] - K_pub[0, 2]) < TH.CALIB_REAL_PRINCIPAL_MAX_PX
+    assert abs(K[1, 2] - K_pub[1, 2]) < TH.CALIB_REAL_PRINCIPAL_MAX_PX
+    assert rig["cameras"]["left"]["rms_px"] <= TH.CALIB_REAL_RMS_MAX_PX
 
 
 def test_published_focal_is_pulled_up_by_left02():

@@ -81,14 +81,31 @@ def test_cameras_sharing_no_pose_are_named(tmp_path):
 
 
 def test_rejected_views_are_listed_with_reason(tmp_path):
-    sess = make_session(tmp_path)
+    """A view of the wrong board pose is rejected and listed with its reason.  It can only
+    be attributed to one camera when the pose has a third view: camera ``left_b`` holds
+    copies of the left images (a second camera at the left one's place), so pose 7 is seen
+    by left, left_b and right, and right's view is the odd one out."""
+    sess = make_session(tmp_path, copies={"left_b": "left"})
     # Overwrite one right image with a left one of another pose: the chessboard is found
-    # but it is the wrong board pose, so its corners disagree with the others.
+    # but it is the wrong board pose, so its corners disagree with the other two views.
     shutil.copy(sess / "charuco" / "left" / "000004.jpg", sess / "charuco" / "right" / "000007.jpg")
     r = run({"session": DirFolder(sess)}, FAST)
     rows = r.tables["rejected"]["rows"]
     assert [(row["camera"], row["pose"]) for row in rows] == [("right", 7)], rows
     assert "inconsistent with the other cameras' views of pose 7" in rows[0]["reason"]
+    assert r.metrics["rms_px_max"].value < 0.3
+    assert r.metrics["detections_rejected"].value == 1
+
+
+def test_two_views_that_disagree_are_both_rejected(tmp_path):
+    """With only two views of a pose, nothing says which one is wrong: both are rejected
+    (and listed), and the rest of the calibration is unharmed."""
+    sess = make_session(tmp_path)
+    shutil.copy(sess / "charuco" / "left" / "000004.jpg", sess / "charuco" / "right" / "000007.jpg")
+    r = run({"session": DirFolder(sess)}, FAST)
+    rows = r.tables["rejected"]["rows"]
+    assert sorted((row["camera"], row["pose"]) for row in rows) == [("left", 7), ("right", 7)], rows
+    assert all("inconsistent with the other cameras' views of pose 7" in row["reason"] for row in rows)
     assert r.metrics["rms_px_max"].value < 0.3
 
 

@@ -64,19 +64,54 @@ def test_exr_roundtrip(tmp_path, pixel_type, tol, c):
 
 
 def test_exr_in_memory_deterministic_tiled_no_datetime(tmp_path):
-    import OpenImageIO as oiio
+    """Equal arrays give byte-identical EXRs (in memory and on disk); the file is tiled
+    64x64, ZIP, half, and carries no DateTime (the header is read back independently)."""
+    import OpenEXR
     a = np.random.default_rng(2).uniform(size=(100, 90, 3)).astype(np.float32)
     d1 = im.write_exr(None, a)
-    d2 = im.write_exr(None, a)
+    d2 = im.write_exr(tmp_path / "y.exr", a.copy())
     assert hashlib.sha256(d1).digest() == hashlib.sha256(d2).digest()
+    assert (tmp_path / "y.exr").read_bytes() == d1
     (tmp_path / "x.exr").write_bytes(d1)
-    inp = oiio.ImageInput.open(str(tmp_path / "x.exr"))
-    spec = inp.spec()
-    inp.close()
-    assert spec.tile_width == 64 and spec.tile_height == 64
-    assert spec.format == oiio.TypeDesc("half")
-    assert spec.getattribute("compression") == "zip"
-    assert spec.getattribute("DateTime") is None
+    f = OpenEXR.File(str(tmp_path / "x.exr"), separate_channels=True)
+    hdr = f.header()
+    assert hdr["type"] == OpenEXR.tiledimage
+    assert (hdr["tiles"].xSize, hdr["tiles"].ySize) == (64, 64)
+    assert hdr["compression"] == OpenEXR.ZIP_COMPRESSION
+    assert "DateTime" not in hdr and "capDate" not in hdr
+    assert sorted(f.channels()) == ["B", "G", "R"]
+    assert all(ch.pixels.dtype == np.float16 for ch in f.channels().values())
+
+
+def test_exr_single_channel_roundtrip_and_name_order(tmp_path):
+    """A (H, W) array is stored as channel Y and read back as (H, W, 1), exactly for
+    half-representable values."""
+    a = (np.arange(12 * 7, dtype=np.float32).reshape(12, 7) / 8.0)
+    b = im.decode_image(im.write_exr(None, a), ".exr")
+    assert b.shape == (12, 7, 1)
+    np.testing.assert_array_equal(b[..., 0], a)
+
+
+def test_exr_no_leak_message_at_exit(tmp_path):
+    """Writing and reading EXRs leaves nothing on stderr at interpreter exit (OpenImageIO's
+    nanobind module used to report leaked instances there)."""
+    import subprocess
+    import sys
+    code = ("import numpy as np; from capture_pipeline.exchange.images import write_exr, read_exr; "
+            f"write_exr({str(tmp_path / 'a.exr')!r}, np.zeros((8, 8, 4), np.float32)); "
+            f"read_exr({str(tmp_path / 'a.exr')!r})")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stderr == ""
+
+
+def test_corrupt_exr_raises_input_error(tmp_path):
+    """A truncated or garbage EXR is an InputError naming the file, not a crash."""
+    data = im.write_exr(None, np.ones((80, 80, 3), np.float32))
+    with pytest.raises(InputError, match="cut.exr"):
+        im.decode_image(data[: len(data) // 2], ".exr", "cut.exr")
+    (tmp_path / "g.exr").write_bytes(b"garbage")
+    with pytest.raises(InputError, match="g.exr: not a readable EXR"):
+        im.read_image(tmp_path / "g.exr")
 
 
 def test_srgb_curve_reference_points_and_inverse():
