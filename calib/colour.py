@@ -17,12 +17,14 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from capture_pipeline.exchange.images import import_colour_science
+
 REFERENCE = "ColorChecker24 - After November 2014"
 
 
 def reference_linear_srgb(name: str = REFERENCE) -> np.ndarray:
     """The chart's 24 patches as linear sRGB (D65), ``(24, 3)``; white patch ~0.9."""
-    import colour
+    colour = import_colour_science()
     if name not in colour.CCS_COLOURCHECKERS:
         raise KeyError(name)
     cc = colour.CCS_COLOURCHECKERS[name]
@@ -34,7 +36,7 @@ def reference_linear_srgb(name: str = REFERENCE) -> np.ndarray:
 
 
 def linear_srgb_to_lab(rgb: np.ndarray) -> np.ndarray:
-    import colour
+    colour = import_colour_science()
     cs = colour.RGB_COLOURSPACES["sRGB"]
     XYZ = colour.RGB_to_XYZ(np.asarray(rgb, np.float64), "sRGB", apply_cctf_decoding=False)
     return colour.XYZ_to_Lab(XYZ, cs.whitepoint)
@@ -42,7 +44,7 @@ def linear_srgb_to_lab(rgb: np.ndarray) -> np.ndarray:
 
 def delta_e2000(rgb_a: np.ndarray, rgb_b: np.ndarray) -> np.ndarray:
     """CIEDE2000 between two ``(N, 3)`` linear sRGB arrays (per row)."""
-    import colour
+    colour = import_colour_science()
     return np.asarray(colour.delta_E(linear_srgb_to_lab(rgb_a), linear_srgb_to_lab(rgb_b), method="CIE 2000"))
 
 

@@ -50,6 +50,11 @@ def sample(img: np.ndarray, px: np.ndarray) -> np.ndarray:
 
     Out-of-image positions replicate the border (callers zero their weights).
     """
+    px = np.asarray(px)
+    if px.ndim != 2 or px.shape[1] != 2:
+        raise ValueError(f"sample: positions must have shape (N, 2), got {px.shape}")
+    if img.ndim not in (2, 3):
+        raise ValueError(f"sample: image must be (H, W) or (H, W, C), got {img.shape}")
     n = len(px)
     if n == 0:
         return np.zeros((0,) + img.shape[2:], dtype=np.float32)
@@ -68,6 +73,8 @@ def colour_correct(rgb: np.ndarray, M: np.ndarray, offset: bool = True) -> np.nd
 
     ``offset=False`` applies only the linear part (for band-pass differences)."""
     M = np.asarray(M, dtype=np.float32)
+    if M.shape != (3, 4) or rgb.ndim != 2 or rgb.shape[1] != 3:
+        raise ValueError(f"colour_correct: expected rgb (N, 3) and M (3, 4), got {rgb.shape} and {M.shape}")
     r, g, b = rgb[:, 0], rgb[:, 1], rgb[:, 2]
     out = np.empty_like(rgb, dtype=np.float32)
     for i in range(3):  # per output channel (a (N,3)@(3,3) matmul is slow in numpy)
@@ -77,7 +84,8 @@ def colour_correct(rgb: np.ndarray, M: np.ndarray, offset: bool = True) -> np.nd
 
 def lowpass_pyramid(img: np.ndarray, level: int) -> np.ndarray:
     """Gaussian pyramid level ``level`` (each level a 5-tap binomial blur + 2x decimation,
-    Burt & Adelson 1983); sample it at ``(px + 0.5) / 2**level - 0.5``."""
+    Burt & Adelson 1983); sample it at ``px / 2**level``: ``cv2.pyrDown`` blurs and keeps
+    the even pixels, so level pixel ``i`` is centred on full-resolution pixel ``2**level i``."""
     out = img
     for _ in range(level):
         out = cv2.pyrDown(out)
@@ -85,9 +93,9 @@ def lowpass_pyramid(img: np.ndarray, level: int) -> np.ndarray:
 
 
 def to_level(px: np.ndarray, level: int) -> np.ndarray:
-    """Full-resolution pixel positions -> positions in pyramid level ``level``."""
-    s = np.float32(0.5 ** level)
-    return (px + 0.5) * s - 0.5
+    """Full-resolution pixel positions -> positions in pyramid level ``level`` (see
+    :func:`lowpass_pyramid`)."""
+    return px * np.float32(0.5 ** level)
 
 
 def top_k(weights: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -50,6 +50,10 @@ def _worker_init() -> None:
     # One thread per worker process: the pool already uses every core.
     for v in _THREAD_VARS:
         os.environ[v] = "1"
+    import logging  # noqa: PLC0415
+
+    # progress lines from inside tasks (capture_pipeline.progress) reach the terminal
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     try:
         import cv2  # noqa: PLC0415
 

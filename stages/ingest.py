@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from capture_pipeline import progress
 from capture_pipeline.errors import InputError
 from capture_pipeline.registry import register
 from capture_pipeline.stage import Chunked, Raw, Result, Stage, field_doc
@@ -211,7 +212,8 @@ def run_chunk(inputs, cfg: Config, frames: range) -> Result:
     L = layout(raw, cfg)
     out = Result(schema="capture_index")
     rows: dict[str, list] = {}
-    for cid in L.cameras:
+    label = f"ingest frames {frames.start}-{frames.stop - 1}"
+    for cid in progress.track(L.cameras, label, unit="cameras"):
         if L.kind[cid] == "video":
             continue
         col = []

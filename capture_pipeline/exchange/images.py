@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import os
+import sys
 from pathlib import Path
 
 import cv2
@@ -189,6 +190,29 @@ def read_exr(path: PathLike) -> np.ndarray:
     except OSError as e:
         raise InputError(f"{p}: cannot read EXR file ({e.strerror})") from None
     return decode_exr(data, str(p))
+
+
+def import_colour_science():
+    """``import colour`` (colour-science) without its optional OpenImageIO backend.
+
+    colour-science imports OpenImageIO at import time when it is installed (for its own
+    image I/O, which this project does not use); OpenImageIO is a nanobind module whose
+    module-level objects can outlive it at interpreter shutdown, printing "nanobind:
+    leaked N instances/types/functions" after an otherwise clean run.  Hiding it while
+    colour is first imported keeps it out of the process.  Use ``colour =
+    import_colour_science()`` wherever ``import colour`` would be written.
+    """
+    if "colour" in sys.modules:
+        return sys.modules["colour"]
+    hide = "OpenImageIO" not in sys.modules
+    if hide:
+        sys.modules["OpenImageIO"] = None  # makes `import OpenImageIO` raise ImportError
+    try:
+        import colour  # noqa: PLC0415
+    finally:
+        if hide and sys.modules.get("OpenImageIO", 0) is None:
+            del sys.modules["OpenImageIO"]
+    return colour
 
 
 # ---------------------------------------------------------------- generic

@@ -1,0 +1,158 @@
+"""The calibrate stage on the simulator's 24-camera rig at 1/4 scale, noise on (issue 4
+"Must show"), against the simulator's ground truth (gt/rig.json): reprojection RMS,
+camera centres and orientations after removing the gauge by a rigid transform (no scale),
+focal lengths, distortion over the image, colour after correction; the QA report holds
+every figure and table the issue lists.  Then bad sessions made from the same images:
+each fails with one line naming the camera(s) and the cause."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from calib import colour as col
+from calib.evaluate import rig_errors, summary
+from calib.stage import Config, run
+from capture_pipeline import thresholds as TH
+from capture_pipeline.errors import InputError
+from capture_pipeline.testing import DirFolder, run_stage
+
+#: Issue 4's synthetic rig: 24 cameras, 1/4 of the 4096x3000 sensor, one frame.
+SYNTH = dict(frames=1, scale=0.25, cameras=24, seed=0, texture_size=512)
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def data():
+    from fixtures.assets import speech_wav
+    from fixtures.cache import cached_synth
+
+    return cached_synth(**SYNTH, audio=speech_wav())
+
+
+@pytest.fixture(scope="module")
+def calibrated(data, tmp_path_factory):
+    """The stage run through the engine (store, manifest, QA), cross-validation on."""
+    store = tmp_path_factory.mktemp("store")
+    return run_stage("calibrate", {"session": data / "session"}, store)
+
+
+def test_geometry_matches_ground_truth(calibrated, data):
+    """RMS <= 0.3 px per camera; centres within 1 mm and orientations within 0.02 deg
+    of GT after a rigid gauge alignment; fx, fy within 0.1 %; the estimated distortion
+    displaces no pixel of the image by 0.2 px or more against the true one."""
+    rig = calibrated.json("rig.json")
+    gt = json.loads((data / "gt" / "rig.json").read_text())
+    assert set(rig["cameras"]) == set(gt["cameras"]) and len(gt["cameras"]) == 24
+    rms = {c: v["rms_px"] for c, v in rig["cameras"].items()}
+    assert max(rms.values()) <= TH.CALIB_SYNTH_RMS_MAX_PX, rms
+    errs = rig_errors(rig, gt)
+    s = summary(errs)
+    worst = {k: max(errs, key=lambda c: abs(errs[c][k])) for k in s}
+    assert s["centre_mm"] <= TH.CALIB_SYNTH_CENTRE_MAX_MM, (s, worst)
+    assert s["angle_deg"] <= TH.CALIB_SYNTH_ANGLE_MAX_DEG, (s, worst)
+    assert max(s["fx_rel"], s["fy_rel"]) <= TH.CALIB_SYNTH_FOCAL_REL_MAX, (s, worst)
+    assert s["distortion_px_max"] < TH.CALIB_SYNTH_DISTORTION_MAX_PX, (s, worst)
+
+
+def test_colour_after_correction(calibrated):
+    """Mean CIEDE2000 to the chart reference <= 1.5 for every camera and <= 1.0 between
+    any two cameras after correction; correction improves on the raw camera colours."""
+    m = calibrated.manifest["qa"]["metrics"]
+    assert m["delta_e_after_max"]["value"] <= TH.CALIB_DE_REFERENCE_MAX and m["delta_e_after_max"]["ok"]
+    assert m["delta_e_between_max"]["value"] <= TH.CALIB_DE_BETWEEN_MAX and m["delta_e_between_max"]["ok"]
+    assert "colour_missing" not in m
+    rows = calibrated.json("qa/tables.json")["colour"]["rows"]
+    assert len(rows) == 24 and all(r["de_after_mean"] < r["de_before_mean"] for r in rows)
+    rig = calibrated.json("rig.json")
+    assert all(not np.allclose(c["colour_matrix"], np.c_[np.eye(3), np.zeros(3)]) for c in rig["cameras"].values())
+
+
+def test_report_has_every_figure_and_flag(calibrated):
+    """The QA report: per camera RMS, used/rejected, residual histogram and vectors,
+    coverage, uncertainty map; rig 3-D picture and camera graph; colour patches and
+    CIEDE2000 table; metrics carry their thresholds (shown red when exceeded)."""
+    members = set(calibrated.members())
+    for fig in ("residual_histogram", "residual_vectors", "coverage", "uncertainty", "rig_3d",
+                "camera_graph", "colour_patches"):
+        assert f"qa/figures/{fig}.png" in members, fig
+    m = calibrated.manifest["qa"]["metrics"]
+    for key, th in (("rms_px_max", TH.CALIB_RMS_MAX_PX), ("uncertainty_px_max", TH.CALIB_UNCERTAINTY_MAX_PX),
+                    ("crossval_px_max", TH.CALIB_CROSSVAL_MAX_PX), ("delta_e_after_max", TH.CALIB_DE_REFERENCE_MAX)):
+        assert m[key]["threshold"] == th and m[key]["ok"], (key, m[key])
+    assert all(f"rms_px/cam{i:02d}" in m for i in range(24))
+    tables = calibrated.json("qa/tables.json")
+    assert {"cameras", "rejected", "colour"} <= set(tables)
+    assert [r["camera"] for r in tables["cameras"]["rows"]] == [f"cam{i:02d}" for i in range(24)]
+    assert {"rms_px", "used", "rejected", "uncertainty_px", "crossval_px"} <= set(tables["cameras"]["rows"][0])
+    details = calibrated.json("calibration.json")
+    assert set(details["used_views"]) == {f"cam{i:02d}" for i in range(24)}
+    assert all(v >= 4 for v in details["used_views"].values())
+
+
+# ---------------------------------------------------------------- bad sessions
+
+def _subset(data, tmp_path, cams=("cam00", "cam01", "cam02")):
+    """A session of three neighbouring cameras copied from the synthetic one."""
+    out = tmp_path / "s"
+    for sub in ("charuco", "colorchecker"):
+        for c in cams:
+            shutil.copytree(data / "session" / sub / c, out / sub / c)
+    s = json.loads((data / "session" / "session.json").read_text())
+    s["cameras"] = list(cams)
+    (out / "session.json").write_text(json.dumps(s))
+    return out, s
+
+
+FAST = Config(cross_validate=False)
+
+
+def test_wrong_dictionary_names_cameras_and_cause(data, tmp_path):
+    out, s = _subset(data, tmp_path)
+    s["board"]["dictionary"] = "DICT_4X4_250"
+    (out / "session.json").write_text(json.dumps(s))
+    with pytest.raises(InputError, match=r"cameras cam00, cam01, cam02: the board was not detected in any image; "
+                                         r"check the board spec .*DICT_4X4_250.*no ChArUco markers"):
+        run({"session": DirFolder(out)}, FAST)
+
+
+def test_wrong_square_size_names_cameras_and_cause(data, tmp_path):
+    """square_mm 45 instead of 40 (markers 30 mm): the markers sit where a 40 mm board
+    puts them, not where the spec says."""
+    out, s = _subset(data, tmp_path)
+    s["board"]["square_mm"] = 45.0
+    (out / "session.json").write_text(json.dumps(s))
+    with pytest.raises(InputError, match=r"cameras cam00, cam01, cam02: the board was not detected in any image; "
+                                         r"check the board spec .*square 45.0 mm.*marker corners disagree"):
+        run({"session": DirFolder(out)}, FAST)
+
+
+def test_camera_that_never_sees_the_board(data, tmp_path):
+    """cam02's board images replaced by its chart image: it never sees the board."""
+    out, _ = _subset(data, tmp_path)
+    chart = (out / "colorchecker" / "cam02" / "000000.png").read_bytes()
+    for f in (out / "charuco" / "cam02").iterdir():
+        f.write_bytes(chart)
+    n = len(list((out / "charuco" / "cam02").iterdir()))
+    with pytest.raises(InputError, match=rf"camera cam02: board found in 0 of {n} images, need 4"):
+        run({"session": DirFolder(out)}, FAST)
+
+
+def test_unreadable_image_names_camera_and_file(data, tmp_path):
+    out, _ = _subset(data, tmp_path)
+    f = sorted((out / "charuco" / "cam01").iterdir())[1]
+    f.write_bytes(f.read_bytes()[:200])
+    with pytest.raises(InputError, match=rf"camera cam01: unreadable image: .*charuco/cam01/{f.name}"):
+        run({"session": DirFolder(out)}, FAST)
+
+
+def test_chart_not_found_names_camera(data, tmp_path):
+    out, _ = _subset(data, tmp_path)
+    board = sorted((out / "charuco" / "cam01").iterdir())[0].read_bytes()
+    (out / "colorchecker" / "cam01" / "000000.png").write_bytes(board)
+    with pytest.raises(InputError, match=r"camera cam01: no ColorChecker found in .*colorchecker/cam01/000000.png"):
+        run({"session": DirFolder(out)}, FAST)
