@@ -38,6 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="capture_pipeline.demo", description=__doc__)
     ap.add_argument("--out", default="demo", help="workspace folder to create (default: demo)")
     ap.add_argument("--frames", type=int, default=DEMO_SYNTH["frames"])
+    ap.add_argument("--scale", type=float, default=DEMO_SYNTH["scale"], help="fraction of 4096x3000")
+    ap.add_argument("--cameras", type=int, default=DEMO_SYNTH["cameras"])
+    ap.add_argument("--texture-resolution", type=int,
+                    default=DEMO_STAGES["texture"]["resolution"], help="texture stage output size")
     ap.add_argument("--executor", default="process")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
@@ -55,14 +59,17 @@ def main(argv: list[str] | None = None) -> int:
     from .runner import Runner  # noqa: PLC0415
 
     out = Path(args.out).absolute()
-    params = dict(DEMO_SYNTH, frames=args.frames, audio=str(speech_wav()))
+    params = dict(DEMO_SYNTH, frames=args.frames, scale=args.scale, cameras=args.cameras,
+                  audio=str(speech_wav()))
+    stages = {"texture": {"resolution": args.texture_resolution,
+                          "geometry_resolution": args.texture_resolution}}
     print(f"[demo] synthetic capture {params} (cached by content)")
     data = cached_synth(progress=_progress_lines(), **params)
     (out).mkdir(parents=True, exist_ok=True)
     wsmod.init(out, rigs={"rig01": {"session": str(data / "session")}},
                subjects={"subj01": {"capture": str(data / "capture"), "rig": "rig01",
                                     "meshes": str(data / "gt" / "meshes")}},
-               stages=DEMO_STAGES, force=True)
+               stages=stages, force=True)
     try:
         ws = wsmod.load(out)
         ex = make_executor(args.executor)
@@ -80,7 +87,11 @@ def main(argv: list[str] | None = None) -> int:
     order = [n for n in stages if any(s.node.stage == n for s in states)]
     index = render_site(Site(title="capture-pipeline demo", stages=order, pages=pages,
                              workspace=str(out)), ws.report_dir)
-    print(f"[demo] {len(done)} stage run(s) done: {', '.join(sorted(n.ref for n in done))}")
+    evs = runner.events.events
+    computed = sorted(e["node"] for e in evs if e["event"] == "stage_end")
+    cached = sorted(e["node"] for e in evs if e["event"] == "cache_hit")
+    print(f"[demo] {len(done)} stage(s) done: {len(computed)} computed"
+          f"{' (' + ', '.join(computed) + ')' if computed else ''}, {len(cached)} cache hit(s)")
     print(f"[demo] synthetic capture QA: {data / 'qa' / 'index.html'}")
     print(f"[demo] report: {index}")
     return 0

@@ -12,7 +12,6 @@ Polygons with more than three corners are fan-triangulated on reading.
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,11 +30,39 @@ class ObjMesh:
 
 
 def _block(prefix: str, arr: np.ndarray, fmt: str) -> str:
+    """Rows of ``arr`` as ``"<prefix> <fmt> <fmt> ...\n"`` lines.
+
+    One ``%`` over the whole array (a C loop) instead of one per row: the same text as
+    ``numpy.savetxt`` with this format, ~3x faster.
+    """
     if len(arr) == 0:
         return ""
-    buf = io.StringIO()
-    np.savetxt(buf, arr, fmt=prefix + " " + " ".join([fmt] * arr.shape[1]), delimiter=" ")
-    return buf.getvalue()
+    row = prefix + " " + " ".join([fmt] * arr.shape[1]) + "\n"
+    return (row * len(arr)) % tuple(arr.ravel().tolist())
+
+
+#: The ``vt`` and ``f`` text of recently written topologies: a mesh sequence shares one
+#: template, so only its ``v`` block changes from frame to frame.
+_TOPOLOGY_TEXT: dict[bytes, str] = {}
+
+
+def _topology_text(t: np.ndarray, ft: np.ndarray, f: np.ndarray) -> str:
+    import hashlib  # noqa: PLC0415
+
+    h = hashlib.blake2b(digest_size=20)
+    for a in (t, ft, f):
+        h.update(str(a.shape).encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    key = h.digest()
+    text = _TOPOLOGY_TEXT.get(key)
+    if text is None:
+        inter = np.stack([f + 1, ft + 1], axis=2).reshape(len(f), 6)
+        faces_text = ("f %d/%d %d/%d %d/%d\n" * len(inter)) % tuple(inter.ravel().tolist()) if len(inter) else ""
+        text = _block("vt", t, "%.6f") + faces_text
+        if len(_TOPOLOGY_TEXT) >= 4:
+            _TOPOLOGY_TEXT.pop(next(iter(_TOPOLOGY_TEXT)))
+        _TOPOLOGY_TEXT[key] = text
+    return text
 
 
 def write_obj(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None = None,
@@ -65,11 +92,7 @@ def write_obj(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None = 
             raise ValueError(f"write_obj: face_uvs shape {ft.shape} != faces shape {f.shape}")
         if ft.size and (ft.min() < 0 or ft.max() >= len(t)):
             raise ValueError("write_obj: face_uvs index out of range of uvs")
-        parts.append(_block("vt", t, "%.6f"))
-        inter = np.stack([f + 1, ft + 1], axis=2).reshape(len(f), 6)
-        buf = io.StringIO()
-        np.savetxt(buf, inter, fmt="f %d/%d %d/%d %d/%d")
-        parts.append(buf.getvalue())
+        parts.append(_topology_text(t, ft, f))
     else:
         parts.append(_block("f", f + 1, "%d"))
     return "".join(parts).encode("ascii")

@@ -1,0 +1,53 @@
+"""`make demo` end to end on a small synthetic capture: every registered stage that the
+demo workspace can feed runs, the report's index and every page open cleanly in
+headless Chromium, and a second run is all cache hits."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import ROOT
+
+pytestmark = pytest.mark.slow
+
+SMALL = ["--frames", "2", "--scale", "0.0625", "--cameras", "24", "--texture-resolution", "512",
+         "--executor", "serial"]
+
+
+def _demo(out):
+    return subprocess.run([sys.executable, "-m", "capture_pipeline.demo", "--out", str(out), *SMALL],
+                          cwd=ROOT, capture_output=True, text=True, timeout=900)
+
+
+def test_demo_runs_every_stage_and_reports(tmp_path):
+    ws = tmp_path / "demo"
+    p = _demo(ws)
+    assert p.returncode == 0, p.stderr[-3000:]
+    index = ws / "reports" / "index.html"
+    assert p.stdout.strip().splitlines()[-1] == f"[demo] report: {index}"
+    # every stage the demo workspace feeds: the rig from its session, the subject from its
+    # capture and external meshes (import_rig needs a rig_dir, which the demo has not)
+    events = [json.loads(line) for line in (ws / "logs" / "events.jsonl").read_text().splitlines()]
+    ended = {e["node"] for e in events if e["event"] == "stage_end"}
+    assert ended == {"rig/rig01/calibrate", "subject/subj01/ingest",
+                     "subject/subj01/import_meshes", "subject/subj01/texture"}
+
+    from tests.capture_pipeline.report.cdp import Browser, find_chromium
+
+    exe = find_chromium()
+    if exe is not None:
+        b = Browser(exe, tmp_path / "profile")
+        try:
+            for page in sorted((ws / "reports").rglob("*.html")):
+                r = b.check(page.as_uri())
+                assert r["problems"] == [], (page.name, r["problems"])
+        finally:
+            b.close()
+
+    again = _demo(ws)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "4 stage(s) done: 0 computed, 4 cache hit(s)" in again.stdout
