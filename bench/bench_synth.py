@@ -11,7 +11,10 @@ Scenarios (each in a fresh subprocess, so its peak RSS is its own):
 Reported per scenario: wall time of the whole call, of the per-camera ray set-up, of
 the frame loop (frames / s = frames / loop time; each frame renders every camera and
 writes its PNGs, the GT mesh and the GT texture) and of the session, plus the peak
-resident memory.
+resident memory.  CPU time (all threads) is reported beside wall time: on a shared
+machine wall time includes waiting for the CPU, while the CPU time bounds what an
+otherwise idle 2-core machine needs (wall >= CPU / 2; the renderer uses 2 worker
+threads plus open3d's own).
 """
 
 from __future__ import annotations
@@ -42,16 +45,21 @@ def _child(name: str) -> dict:
 
     params = dict(SCENARIOS[name], audio=speech_wav())
     marks: dict[str, float] = {}
+    cpu: dict[str, float] = {}
     t0 = time.perf_counter()
+    c0 = time.process_time()
 
     def progress(step: str, done: int, total: int) -> None:
-        now = time.perf_counter() - t0
+        now, cnow = time.perf_counter() - t0, time.process_time() - c0
         marks.setdefault(f"{step}_start", now)
+        cpu.setdefault(f"{step}_start", cnow)
         marks[f"{step}_end"] = now
+        cpu[f"{step}_end"] = cnow
 
     with tempfile.TemporaryDirectory() as td:
         summary = synthesize(Path(td) / "out", progress=progress, **params)
         total = time.perf_counter() - t0
+        total_cpu = time.process_time() - c0
         size = sum(p.stat().st_size for p in (Path(td) / "out").rglob("*") if p.is_file())
     # "frames" fires with done=0 just before the loop and after every frame
     frames_s = marks["frames_end"] - marks["frames_start"]
@@ -59,7 +67,9 @@ def _child(name: str) -> dict:
         "params": {k: (str(v) if k == "audio" else v) for k, v in params.items() if k != "audio"},
         "resolution": summary["resolution"], "pixels_per_frame": summary["resolution"][0]
         * summary["resolution"][1] * params["cameras"],
-        "total_s": round(total, 2), "frame_loop_s": round(frames_s, 2),
+        "total_s": round(total, 2), "total_cpu_s": round(total_cpu, 2),
+        "frame_loop_s": round(frames_s, 2),
+        "frame_loop_cpu_s": round(cpu["frames_end"] - cpu["frames_start"], 2),
         "frames_per_s": round(params["frames"] / frames_s, 4),
         "s_per_frame": round(frames_s / params["frames"], 3),
         "rays_setup_s": round(marks["rays_end"] - marks["rays_start"], 2) if "rays_end" in marks else None,

@@ -307,7 +307,7 @@ def build_result(rig: dict, sol: RigSolution, ex: dict, config: Config) -> Resul
                "corners_total": int(len(inl)), "corners_outliers": int((~inl).sum()),
                "spanning_tree": {cams[c]: (cams[int(p)] if p >= 0 else None) for c, p in enumerate(sol.parent)},
                "shared_poses": sol.W.tolist(), "ba_iterations": sol.ba.iterations,
-               "ba_seconds": sol.ba.seconds, "sigma_px": float(np.sqrt(sol.ba.sigma2)),
+               "sigma_px": float(np.sqrt(sol.ba.sigma2)),
                "intrinsics_std": {cams[c]: np.sqrt(np.maximum(np.diag(sol.ba.cov_intr[c]), 0)).tolist() for c in sol.ba.K}}
     r.json("calibration.json", details)
 
@@ -332,7 +332,7 @@ def build_result(rig: dict, sol: RigSolution, ex: dict, config: Config) -> Resul
     r.metric("detection_fraction_min", frac, threshold=TH.CALIB_MIN_DETECTION_FRACTION, compare=">=",
              label="lowest fraction of a camera's images used")
     r.metric("images", n_imgs, label="board images read")
-    r.metric("ba_seconds", sol.ba.seconds, unit="s", label="bundle adjustment time")
+    r.timing("bundle_adjustment", sol.ba.seconds)  # event log only: wall time is not a result
     r.metric("corners", int(inl.sum()), label="corners in the final solve")
     for c, cam in enumerate(cams):
         r.metric(f"rms_px/{cam}", rms[c], threshold=TH.CALIB_RMS_MAX_PX, unit="px", label=f"{cam} RMS")

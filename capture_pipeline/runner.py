@@ -74,23 +74,34 @@ def open_inputs(store: Store, stage: Stage, inputs: dict) -> Inputs:
     return out
 
 
-def execute(task: Task) -> str:
-    """Run one task in whatever process the executor chose; return the artifact id."""
+def _deterministic_numerics():
+    """BLAS reductions are ordered by the thread count; one BLAS thread in every task makes
+    results the same bytes whether a worker process (one thread) or the main process (every
+    core) ran it.  OpenCV and torch element-wise work keep their threads."""
+    from threadpoolctl import threadpool_limits  # noqa: PLC0415
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def execute(task: Task) -> tuple[str, dict]:
+    """Run one task in whatever process the executor chose; return the artifact id and
+    the stage's timings (for the event log; empty on a cache hit)."""
     store = open_store(task.store_url)
     stage = registry.get(task.stage, task.module)
     with store.lock(task.key):
         if not task.force:
             hit = store.lookup_action(task.key)
             if hit:
-                return hit
+                return hit, {}
         cfg = config_from_dict(stage.config, task.params, f"stage {stage.name} config")
         inputs = open_inputs(store, stage, task.inputs)
         prov = _provenance(stage, task.params, task.inputs, task.chunk)
         try:
-            if task.chunk is None:
-                result = stage.run(inputs, cfg)  # type: ignore[misc]
-            else:
-                result = stage.chunked.run_chunk(inputs, cfg, range(*task.chunk))  # type: ignore[union-attr]
+            with _deterministic_numerics():
+                if task.chunk is None:
+                    result = stage.run(inputs, cfg)  # type: ignore[misc]
+                else:
+                    result = stage.chunked.run_chunk(inputs, cfg, range(*task.chunk))  # type: ignore[union-attr]
         except PipelineError:
             raise
         except Exception as exc:  # a bug or a numerical failure: say where
@@ -99,7 +110,7 @@ def execute(task: Task) -> str:
                              f" failed: {type(exc).__name__}: {exc}") from exc
         aid = write_result(store, result, prov)
         store.record_action(task.key, aid)
-        return aid
+        return aid, dict(result.timings)
 
 
 @dataclass
@@ -373,16 +384,17 @@ class Runner:
         if not tasks and not chunked:
             return
         counts: dict[Node, int] = {}
-        for i, aid in self.executor.map(execute, tasks):
+        for i, (aid, timings) in self.executor.map(execute, tasks):
             n, ci = owners[i]
             counts[n] = counts.get(n, 0) + 1
             info = chunked[n]
             if ci is None:
                 done[n] = aid
-                self._finish(n, aid, info)
+                self._finish(n, aid, info, timings)
             else:
                 info["ids"][ci] = aid
-                ev.emit("chunk_done", node=n.ref, chunk=list(tasks[i].chunk), artifact=aid)
+                ev.emit("chunk_done", node=n.ref, chunk=list(tasks[i].chunk), artifact=aid,
+                        timings=timings)
                 ev.advance(n.ref, counts[n], info["n"])
         for n, info in chunked.items():
             if "ids" not in info:
@@ -390,15 +402,17 @@ class Runner:
             st = self.stages[n.stage]
             with self.store.lock(info["key"]):
                 chunks = [self.store.view(c) for c in info["ids"]]
-                final = st.chunked.finalize(info["inputs"], info["cfg"], chunks) if st.chunked.finalize else None  # type: ignore[union-attr]
+                with _deterministic_numerics():
+                    final = st.chunked.finalize(info["inputs"], info["cfg"], chunks) if st.chunked.finalize else None  # type: ignore[union-attr]
                 prov = _provenance(st, info["params"], info["ins"])
                 prov["chunks"] = list(info["ids"])
                 aid = merge_results(self.store, info["ids"], final, prov, schema=st.name)
                 self.store.record_action(info["key"], aid)
             done[n] = aid
-            self._finish(n, aid, info)
+            self._finish(n, aid, info, final.timings if final is not None else {})
 
-    def _finish(self, n: Node, aid: str, info: dict) -> None:
+    def _finish(self, n: Node, aid: str, info: dict, timings: dict | None = None) -> None:
         self.store.set_ref(n.ref, aid)
         self.events.emit("stage_end", node=n.ref, artifact=aid,
-                         seconds=round(time.time() - info["t0"], 3), chunks=info["n"])
+                         seconds=round(time.time() - info["t0"], 3), chunks=info["n"],
+                         timings=timings or {})

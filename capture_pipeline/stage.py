@@ -242,6 +242,7 @@ class Result:
     metrics: dict = field(default_factory=dict)
     tables: dict = field(default_factory=dict)
     figures: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
 
     def _add(self, name: str, entry: dict) -> None:
         if name in self._members:
@@ -283,6 +284,12 @@ class Result:
 
     def table(self, key: str, rows: list[dict], caption: str = "") -> None:
         self.tables[key] = {"caption": caption, "rows": rows}
+
+    def timing(self, key: str, seconds: float) -> None:
+        """Record how long a part took.  Timings go to the run's event log (``chunk_done``
+        / ``stage_end`` events), never into the artifact: artifacts must be the same bytes
+        on every run, and wall time is not."""
+        self.timings[key] = round(float(self.timings.get(key, 0.0)) + float(seconds), 4)
 
     def figure(self, key: str, png: bytes, caption: str = "") -> None:
         if not png.startswith(b"\x89PNG"):

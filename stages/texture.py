@@ -37,6 +37,7 @@ import numpy as np
 
 from capture_pipeline.blend import (colour_correct, fill_nearest, lowpass_pyramid, sample,
                                     smoothstep, to_level, top_k, view_weight)
+from capture_pipeline import progress
 from capture_pipeline.errors import ConfigError, InputError
 from capture_pipeline.projection import RigCamera, parse_rig, project, vertex_normals
 from capture_pipeline.registry import register
@@ -45,7 +46,7 @@ from capture_pipeline.texel_map import TexelMap, get_texel_map, interpolate, sto
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps, point_visibility
 
-VERSION = "2"
+VERSION = "3"
 
 
 @dataclass(frozen=True)
@@ -71,8 +72,10 @@ class Config:
                                                "depth is a depth discontinuity")
     band_level: int = field_doc(2, "Gaussian-pyramid level splitting low from high band "
                                    "(0: no split, plain weighted average of all views)")
-    detail_views: int = field_doc(2, "views blended for the high band (the best by weight)")
-    detail_power: float = field_doc(2.0, "the high-band views are blended with weight^this")
+    detail_views: int = field_doc(4, "views blended for the high band (the best by weight); "
+                                     "4 keeps the texel std of a static head within 1.05x "
+                                     "of a plain average of all views (2: 1.32x)")
+    detail_power: float = field_doc(1.0, "the high-band views are blended with weight^this")
     gutter: int = field_doc(4, "texels of gutter around every UV island")
     trusted_weight: float = field_doc(1.0, "coverage = min(1, sum over views of "
                                            "cos x fade / this): 1 = one frontal unfaded view")
@@ -442,7 +445,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     store = getattr(inputs["meshes"], "store", None)
     tm, _ = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
     island = tm.scatter(np.ones(tm.n, bool), fill=False)
-    for f in frames:
+    for f in progress.track(frames, f"texture frames {frames.start}-{frames.stop - 1}"):
         avail = [c for c in cams if reader.available(c.id, f)]
         if not avail:
             raise InputError(f"frame {f}: no camera has this frame")
@@ -470,7 +473,11 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     res.array(f"dominant/{start:06d}.npy", np.stack(doms), units="camera index")
     res.array(f"flicker/{start:06d}.npy", np.stack([fsum, fsq]).astype(np.float32),
               units="sum, sum of squares of linear RGB")
-    res.json(f"timings/{start:06d}.json", timings)
+    # wall times go to the event log (chunk_done), never into the artifact
+    for t in timings:
+        for k, v in t.items():
+            if k != "frame":
+                res.timing(k, v)
     res.attrs = {"cameras": [c.id for c in cams]}
     return res
 
@@ -494,7 +501,7 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
     island = tm.scatter(tm.inside, fill=False)
     # per-frame stats and flicker over the sequence
     fsum = fsq = None
-    tim = []
+
     qa_stats = qa_dom = exr = None
     for c in chunks:
         for m in c.members():
@@ -502,8 +509,6 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
                 a = c.array(m).astype(np.float64)
                 fsum = a[0] if fsum is None else fsum + a[0]
                 fsq = a[1] if fsq is None else fsq + a[1]
-            elif m.startswith("timings/"):
-                tim.extend(c.json(m))
         start = min(int(m.split("/")[1][:6]) for m in c.members() if m.startswith("stats/"))
         st_name = f"stats/{start:06d}.npy"
         st = c.array(st_name)
@@ -548,10 +553,6 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
         for name, (u, v) in CROPS.items():
             res.figure(f"crop_{name}", encode_png(to_srgb8(_crop(tex, u, v, 256))),
                        caption=f"100% crop ({name}) of frame {qa}")
-    if tim:
-        keys = [k for k in ("decode", "visibility", "sampling", "blending", "encode") if k in tim[0]]
-        res.table("timings", [{"stage part": k, "mean s/frame": round(float(np.mean([t[k] for t in tim])), 3)}
-                              for k in keys], caption="time per frame by part")
     return res
 
 

@@ -264,9 +264,10 @@ def test_temporal_flicker_of_a_static_head(tmp_path):
     view that sees the texel (band_level = 0), which is the noise of averaging the views;
     the default band-split blend takes its high band from the best views only and must
     not be noisier than 1.2x that.  Both are compared by the median over texels seen by
-    two or more cameras (eyeballs excluded) of the per-texel std over 8 frames (ddof 1),
-    and the reference itself is checked against the noise model propagated analytically
-    (see docs/texture.md) to make sure it measures sensor noise.
+    two or more cameras (eyeballs excluded) of the per-texel std over 8 frames (ddof 1).
+    With ground-truth meshes nothing but the images changes between frames, so the
+    reference is exactly the sensor noise (plus 8-bit quantisation) carried through the
+    view average; the ratio isolates what the band split adds.
     """
     root = _synth(frames=8, static=True)
     store = Store(str(tmp_path / "store"))
