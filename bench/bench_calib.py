@@ -118,6 +118,7 @@ import json, resource, sys, time
 import numpy as np
 import mrcal
 d = np.load(sys.argv[1])
+plain = sys.argv[3] == "plain"
 oi = dict(intrinsics=d["intrinsics"].copy(), extrinsics_rt_fromref=d["extrinsics"].copy(),
           frames_rt_toref=d["frames"].copy(), points=None,
           observations_board=d["observations"].copy(),
@@ -127,7 +128,7 @@ oi = dict(intrinsics=d["intrinsics"].copy(), extrinsics_rt_fromref=d["extrinsics
           calibration_object_spacing=float(d["spacing"]), calobject_warp=None,
           do_optimize_intrinsics_core=True, do_optimize_intrinsics_distortions=True,
           do_optimize_extrinsics=True, do_optimize_frames=True, do_optimize_calobject_warp=False,
-          do_apply_outlier_rejection=True, do_apply_regularization=True, verbose=False)
+          do_apply_outlier_rejection=not plain, do_apply_regularization=not plain, verbose=False)
 t0 = time.perf_counter()
 stats = mrcal.optimize(**oi)
 dt = time.perf_counter() - t0
@@ -137,7 +138,24 @@ for i in range(len(oi["intrinsics"])):
     m = mrcal.cameramodel(optimization_inputs=oi, icam_intrinsics=i)
     v = mrcal.unproject(grid, *m.intrinsics(), normalize=True) * depth[i]
     unc.append(np.asarray(mrcal.projection_uncertainty(v, model=m, atinfinity=False, what="rms-stdev")).tolist())
-out = dict(seconds=dt, rms_px=float(stats["rms_reproj_error__pixels"]),
+# Intrinsics of other solvers (ours, chained) against mrcal's, the way mrcal compares two
+# calibrations: mrcal.projection_diff fits the implied rotation/translation between the
+# two cameras' frames (a shift of the principal point that a small rotation undoes is
+# no difference), at the board's distance; divided by mrcal's own uncertainty there.
+cmp = {}
+for name in ("ours", "chained"):
+    ratios, diffs = [], []
+    for i in range(len(oi["intrinsics"])):
+        m = mrcal.cameramodel(optimization_inputs=oi, icam_intrinsics=i)
+        other = mrcal.cameramodel(intrinsics=("LENSMODEL_OPENCV5", d[name][i]), imagersize=d["imagersizes"][i])
+        difflen, _, q0, _ = mrcal.projection_diff((other, m), gridn_width=24, gridn_height=18,
+                                                  distance=float(depth[i]), use_uncertainties=False)
+        v = mrcal.unproject(q0, *m.intrinsics(), normalize=True) * depth[i]
+        u = mrcal.projection_uncertainty(v, model=m, atinfinity=False, what="rms-stdev")
+        diffs.append(float(np.sqrt(np.mean(difflen ** 2))))
+        ratios.append(float(np.sqrt(np.mean(difflen ** 2)) / np.sqrt(np.mean(u ** 2))))
+    cmp[name] = dict(diff_px_rms=diffs, ratio=ratios)
+out = dict(seconds=dt, compare=cmp, rms_px=float(stats["rms_reproj_error__pixels"]),
            intrinsics=oi["intrinsics"].tolist(), extrinsics=oi["extrinsics_rt_fromref"].tolist(),
            outliers=int((oi["observations_board"][..., 2] < 0).sum()), uncertainty_px=unc,
            version=getattr(mrcal, "__version__", "2.x"),
@@ -152,8 +170,9 @@ def mrcal_available() -> bool:
     return subprocess.run([MRCAL_PY, "-c", "import mrcal"], capture_output=True).returncode == 0
 
 
-def run_mrcal(dets, spec, size, seed_K, seed_d, seed_extr, seed_board, depth, grid):
-    """mrcal.optimize on the same detections in a /usr/bin/python3 subprocess."""
+def run_mrcal(dets, spec, size, seed_K, seed_d, seed_extr, seed_board, depth, grid, others, plain=False):
+    """mrcal.optimize on the same detections in a /usr/bin/python3 subprocess; ``others``
+    ``{name: (n_cams, 9) intrinsics}`` are compared with mrcal's by mrcal.projection_diff."""
     from calib.bundle import rodrigues
     obj = spec.object_points()
     s = spec.square_mm
@@ -180,11 +199,12 @@ def run_mrcal(dets, spec, size, seed_K, seed_d, seed_extr, seed_board, depth, gr
     extr = np.array([np.r_[rodrigues(seed_extr[c][0]), seed_extr[c][1]] for c in sorted(dets) if c != 0])
     with tempfile.TemporaryDirectory() as td:
         inp, outp, scr = Path(td) / "in.npz", Path(td) / "out.json", Path(td) / "run.py"
-        np.savez(inp, intrinsics=intr, extrinsics=extr, frames=frames, observations=np.array(rows),
+        np.savez(inp, ours=np.array(others["ours"]), chained=np.array(others["chained"]), intrinsics=intr, extrinsics=extr, frames=frames, observations=np.array(rows),
                  indices=np.array(idx), imagersizes=np.array([size] * len(intr)), spacing=s,
                  grid=grid, depth=np.array([depth[c] for c in sorted(dets)]))
         scr.write_text(_MRCAL_SCRIPT)
-        p = subprocess.run([MRCAL_PY, str(scr), str(inp), str(outp)], capture_output=True, text=True)
+        p = subprocess.run([MRCAL_PY, str(scr), str(inp), str(outp), "plain" if plain else "default"],
+                           capture_output=True, text=True)
         if p.returncode:
             raise RuntimeError(f"mrcal failed: {p.stderr[-2000:]}")
         res = json.loads(outp.read_text())
@@ -218,7 +238,9 @@ def intrinsics_vs_mrcal(K, dist, mr, grid, depth) -> dict:
 
 # ---------------------------------------------------------------- main
 
-def main() -> dict:
+def main(data: Path | None = None) -> dict:
+    """``data``: a synthetic capture folder to use instead of ``cached_synth(**SYNTH)``
+    (``python -m bench.bench_calib --data DIR``, e.g. a capture rendered earlier)."""
     from calib import graph
     from calib.solve import solve_rig
     from calib.stage import Config, detect_session, read_session, _median_depth
@@ -227,7 +249,7 @@ def main() -> dict:
     from fixtures.assets import speech_wav
     from fixtures.cache import cached_synth
 
-    data = cached_synth(**SYNTH, audio=speech_wav())
+    data = Path(data) if data is not None else cached_synth(**SYNTH, audio=speech_wav())
     gt = json.loads((data / "gt" / "rig.json").read_text())
     folder = DirFolder(data / "session")
     session = read_session(folder)
@@ -252,7 +274,7 @@ def main() -> dict:
     (Kc, dc, ec), t_ch, mem_ch = _timed_peak(lambda: chained(dets, obj, size, parent))
     e_ch = _errors(_rig(ids, size, Kc, dc, ec), gt)
 
-    result = {"input": {"synth": SYNTH, "cameras": len(dets), "resolution": list(size),
+    result = {"input": {"synth": SYNTH, "data": str(data), "cameras": len(dets), "resolution": list(size),
                         "board_views": sum(len(d) for d in dets.values()), "corners": n_corners,
                         "board_poses": len({p for d in dets.values() for p in d}),
                         "views_rejected_by_detector": len(rejected), "detect_seconds": round(t_detect, 2)},
@@ -269,14 +291,44 @@ def main() -> dict:
                                                for c in dets})
         depth = {c: _median_depth(sol, c, obj) for c in dets}
         grid = grid_pixels(size, *cfg.uncertainty_grid)
-        mr = run_mrcal(dets, spec, size, Kc, dc, ec, board_w, depth, grid)
+        def vec(K, d):
+            return [np.r_[K[c][0, 0], K[c][1, 1], K[c][0, 2], K[c][1, 2], np.asarray(d[c])[:5]] for c in sorted(dets)]
+        others = {"ours": vec(sol.ba.K, sol.ba.dist), "chained": vec(Kc, dc)}
+        for plain in (True, False):
+            mr = run_mrcal(dets, spec, size, Kc, dc, ec, board_w, depth, grid, others, plain=plain)
+            if plain:
+                # The same least-squares problem as ours: no outlier rejection, no regularisation.
+                cm = mr["compare"]["ours"]
+                e_pl = _errors(_rig(ids, size, mr["K"], mr["dist"], mr["extr"]), gt)
+                result["mrcal_plain"] = {
+                    **e_pl, "seconds": mr["seconds"], "rms_px": mr["rms_px"], "outliers": mr["outliers"],
+                    "note": "mrcal.optimize without outlier rejection or regularisation (our problem)",
+                    "uncertainty_px_rms_max": float(max(np.sqrt(np.mean(np.square(u))) for u in mr["uncertainty_px"])),
+                    "ours_diff_px_rms_max": max(cm["diff_px_rms"]),
+                    "ours_diff_px_rms_median": float(np.median(cm["diff_px_rms"])),
+                    "ours_ratio_to_mrcal_uncertainty_max": max(cm["ratio"]),
+                    "ours_ratio_to_mrcal_uncertainty_median": float(np.median(cm["ratio"])),
+                    "cameras_within_mrcal_uncertainty": int(sum(r <= 1.0 for r in cm["ratio"]))}
         e_mr = _errors(_rig(ids, size, mr["K"], mr["dist"], mr["extr"]), gt)
         result["mrcal"] = {**e_mr, "seconds": mr["seconds"], "peak_rss_mib": mr["peak_rss_mib"],
                            "rms_px": mr["rms_px"], "outliers": mr["outliers"], "version": mr["version"],
                            "uncertainty_px_rms_max": float(max(np.sqrt(np.mean(np.square(u)))
                                                                for u in mr["uncertainty_px"]))}
-        result["ours_vs_mrcal_intrinsics"] = intrinsics_vs_mrcal(sol.ba.K, sol.ba.dist, mr, grid, depth)
-        result["chained_vs_mrcal_intrinsics"] = intrinsics_vs_mrcal(Kc, dc, mr, grid, depth)
+        for name in ("ours", "chained"):
+            cm = mr["compare"][name]
+            result[f"{name}_vs_mrcal_intrinsics"] = {
+                "method": "mrcal.projection_diff (implied transform fitted) at the board distance, RMS over a 24x18 grid",
+                "diff_px_rms_max": max(cm["diff_px_rms"]), "diff_px_rms_median": float(np.median(cm["diff_px_rms"])),
+                "ratio_to_mrcal_uncertainty_max": max(cm["ratio"]),
+                "ratio_to_mrcal_uncertainty_median": float(np.median(cm["ratio"])),
+                "cameras_within_mrcal_uncertainty": int(sum(r <= 1.0 for r in cm["ratio"])),
+                "cameras_within_2x_mrcal_uncertainty": int(sum(r <= 2.0 for r in cm["ratio"]))}
+            result[f"{name}_vs_mrcal_same_ray"] = (intrinsics_vs_mrcal(sol.ba.K, sol.ba.dist, mr, grid, depth)
+                                                    if name == "ours" else intrinsics_vs_mrcal(Kc, dc, mr, grid, depth))
+        from calib.uncertainty import projection_uncertainty_frames
+        ours_u = [float(np.sqrt(np.mean(projection_uncertainty_frames(sol.ba, c, size, depth[c], *cfg.uncertainty_grid) ** 2)))
+                  for c in sorted(dets)]
+        result["ours"]["uncertainty_px_rms_max"] = max(ours_u)
         result["ratios_mrcal_over_ours"] = {k: e_mr[k] / max(e_ours[k], 1e-12)
                                             for k in ("centre_mm_rms", "angle_deg_rms", "focal_rel_max")}
         result["time_ratio_ours_over_mrcal"] = t_ours / mr["seconds"]
@@ -295,4 +347,8 @@ def _pose(det, obj, K, d):
 
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
-    main()
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=None, help="synthetic capture folder (default: cached_synth)")
+    main(ap.parse_args().data)

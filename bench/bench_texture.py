@@ -161,11 +161,19 @@ def run_open3d(d: Path, tex_size: int) -> tuple[np.ndarray, dict]:
     prep = time.perf_counter() - t0
     from capture_pipeline.exchange.mesh import read_obj
 
+    from fixtures.head import load_ict
+
     m = read_obj((d / "meshes" / "000000.obj").read_bytes(), "000000.obj")
+    faces, fuv = np.asarray(m.faces, np.int64), np.asarray(m.face_uvs, np.int64)
+    # the ICT eyeballs' UVs lie over the face tile; Open3D bakes every triangle into its
+    # UVs, so the (hidden) eyeballs would paint over the face: give it the head without them
+    ict = load_ict()
+    eye = np.isin(np.asarray(ict["part"])[faces[:, 0]],
+                  [list(ict["part_names"]).index("eyeball_left"), list(ict["part_names"]).index("eyeball_right")])
     mesh = o3d.t.geometry.TriangleMesh()
     mesh.vertex.positions = o3d.core.Tensor(np.asarray(m.vertices, np.float32))
-    mesh.triangle.indices = o3d.core.Tensor(np.asarray(m.faces, np.int64))
-    mesh.triangle.texture_uvs = o3d.core.Tensor(np.asarray(m.uvs, np.float32)[np.asarray(m.face_uvs)])
+    mesh.triangle.indices = o3d.core.Tensor(faces[~eye])
+    mesh.triangle.texture_uvs = o3d.core.Tensor(np.asarray(m.uvs, np.float32)[fuv[~eye]])
     t0 = time.perf_counter()
     alb = mesh.project_images_to_albedo(imgs, Ks, Ts, tex_size, True)
     secs = time.perf_counter() - t0
@@ -185,7 +193,7 @@ def bench_peer(store_dir: Path) -> dict:
     gtz = np.load(d / "gt.npz")
     gt, valid = gtz["gt"], gtz["valid"]
     st = Store(str(store_dir / "peer"))
-    ov = {"texture": {"resolution": R, "geometry_resolution": R, "stats_size": R}}
+    ov = {"texture": {"resolution": R, "stats_size": R}}
     run_stage("import_meshes", {"meshes": d / "meshes"}, st)
     run_stage("ingest", {"capture": d / "capture"}, st)
     run_stage("import_rig", {"rig_dir": d / "rig"}, st)
@@ -201,23 +209,31 @@ def bench_peer(store_dir: Path) -> dict:
     tex = decode_image(v.bytes("textures/000000.exr"), ".exr", "t")[:, :, :3].astype(np.float32)
     mask = valid & (v.array("stats/000000.npy")[0, :, :, 0] >= 2)
     o3d_tex8, o3d_t = run_open3d(d, R)
-    o3d_lin = _linear(o3d_tex8)
-    # Open3D's albedo image has row 0 at v = 0 (the OBJ-bottom); ours has row 0 at the top
-    flipped = o3d_lin[::-1]
-    m_ours, m_o3d = _gt_metrics(tex, gt, mask), _gt_metrics(flipped, gt, mask)
-    m_o3d_unflipped = _gt_metrics(o3d_lin, gt, mask)
-    texel_map_s = max(0.0, tim1.get("texel_map", 0.0) - tim.get("texel_map", 0.0))
+    o3d_lin = _linear(o3d_tex8)  # its albedo has our orientation (row 0 = top, v = 1)
+    m_ours, m_o3d = _gt_metrics(tex, gt, mask), _gt_metrics(o3d_lin, gt, mask)
+    from capture_pipeline.exchange.mesh import read_obj
+    from capture_pipeline.texel_map import build_texel_map
+
+    mo = read_obj((d / "meshes" / "000000.obj").read_bytes(), "000000.obj")
+    t0 = time.perf_counter()
+    build_texel_map(mo.uvs, mo.face_uvs, R, 4)
+    texel_map_s = time.perf_counter() - t0
     return {
         "inputs": {"views": 8, "image": [1024, 750], "texture": R, "mask_fraction": round(float(mask.mean()), 4)},
         "stage": {"seconds_end_to_end": round(ours, 3), "first_run_seconds": round(first, 3),
-                  "texel_map_build_s": round(tim1.get("texel_map", 0.0), 3),
+                  "texel_map_build_s": round(texel_map_s, 3),
                   "texel_map_read_s": round(tim.get("texel_map", 0.0), 3),
                   "split_s": {k: tim[k] for k in ("decode", "visibility", "sampling", "blending", "encode") if k in tim},
                   **m_ours},
-        "open3d": {**o3d_t, **m_o3d, "psnr_db_if_not_flipped": m_o3d_unflipped["psnr_db"]},
+        "open3d": {**o3d_t, **m_o3d, "note": "eyeball triangles removed (their UVs overlap the face tile)"},
         "speedup": round(o3d_t["seconds"] / ours, 2),
-        "speedup_excluding_texel_map_note": "the stage time is a rerun with the texel map read from the store; "
-                                            f"the one-time build took {texel_map_s:.2f} s more",
+        "speedup_per_frame_work": round(o3d_t["seconds"] / max(1e-9, sum(
+            tim[k] for k in ("decode", "visibility", "sampling", "blending", "encode") if k in tim)), 2),
+        "speedup_note": "speedup: Open3D's call vs the stage's whole rerun (runner, per-frame "
+                        "work, finalize QA); per_frame_work: vs the chunk's decode + visibility + "
+                        "sampling + blending + encode (what Open3D's call does)",
+        "texel_map_note": "the stage times are a rerun with the texel map read from the store; "
+                          f"the one-time build took {texel_map_s:.2f} s more",
         "psnr_gain_db": round(m_ours["psnr_db"] - m_o3d["psnr_db"], 3),
         "targets": {"speedup_min": 10, "psnr_gain_min_db": 2},
     }

@@ -48,6 +48,8 @@ class BAResult:
     iterations: int
     seconds: float
     rejected_views: list              # (cam, pose, reason) dropped whole after the first solve
+    cov: np.ndarray | None = None     # (n, n) covariance of every unknown (layout below)
+    layout: dict | None = None        # {"free": (9,) bool, "intr": {cam: col}, "extr": {cam: col}, "pose": {pose: col}}
 
 
 def rodrigues(R: np.ndarray) -> np.ndarray:
@@ -268,5 +270,6 @@ def bundle_adjust(views: list[tuple[int, int, np.ndarray, np.ndarray]], obj_pts:
         else:
             cov_e[c] = np.zeros((6, 6))
     board = {p: (rotmat(x[L.pose0[p]:L.pose0[p] + 3]), x[L.pose0[p] + 3:L.pose0[p] + 6].copy()) for p in poses}
+    layout = {"free": L.free.copy(), "intr": dict(L.intr0), "extr": dict(L.extr0), "pose": dict(L.pose0)}
     return BAResult(out_K, out_d, out_R, out_t, board, res2, obs_cam, obs_pose, obs_px, inlier, rms,
-                    sigma2, cov_i, cov_e, it1 + it2, time.perf_counter() - t0, rejected_views)
+                    sigma2, cov_i, cov_e, it1 + it2, time.perf_counter() - t0, rejected_views, cov, layout)

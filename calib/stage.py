@@ -35,7 +35,7 @@ from .bundle import rodrigues
 from .intrinsics import MODELS
 from .solve import CameraFailed, DisconnectedCameras, RigSolution, solve_rig
 from .targets import BoardSpec, detect
-from .uncertainty import projection_difference, projection_uncertainty
+from .uncertainty import projection_difference, projection_uncertainty_frames
 
 VERSION = "1"
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")
@@ -47,7 +47,7 @@ class Config:
     min_corners: int = field_doc(8, "ChArUco detections with fewer corners are rejected")
     subpix_half_window: int = field_doc(11, "cornerSubPix half window (px), capped at 0.4 x corner spacing")
     homography_tol: float = field_doc(0.12, "reject a detection whose board->image homography RMS exceeds this fraction of a square")
-    marker_tol: float = field_doc(0.06, "reject when marker corners miss the corners' homography by this fraction of a square (wrong square/marker size)")
+    marker_tol: float = field_doc(0.035, "reject when marker corners miss the corners' homography by this fraction of a square (wrong square/marker size; right specs give <= 0.024, 45 mm squares on a 40/30 mm board 0.05)")
     view_outlier_factor: float = field_doc(3.0, "drop a board view whose RMS exceeds this x the camera's median view RMS")
     huber_px: float = field_doc(1.0, "Huber loss knee of the bundle adjustment (px)")
     outlier_px: float = field_doc(5.0, "corners further than this (and 5 robust sigmas) are dropped after the first solve")
@@ -198,8 +198,7 @@ def calibrate_session(folder, config: Config):
         rejected.append((cams[c], p, why))
     gx, gy = config.uncertainty_grid
     depth = {c: _median_depth(sol, c, obj) for c in dets}
-    unc_maps = {c: projection_uncertainty(sol.ba.K[c], sol.ba.dist[c], sol.ba.cov_intr[c], sizes[c], depth[c], gx, gy)
-                for c in dets}
+    unc_maps = {c: projection_uncertainty_frames(sol.ba, c, sizes[c], depth[c], gx, gy) for c in dets}
     cross = None
     if config.cross_validate:
         cross = _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy)
@@ -215,18 +214,41 @@ def calibrate_session(folder, config: Config):
     return rig, sol, extras
 
 
+def split_poses(dets: dict) -> dict[int, int]:
+    """Board pose -> half (0 or 1), balancing every camera's views between the halves:
+    poses are taken in order and each goes to the half where the cameras seeing it have
+    fewer views so far (an even/odd split leaves a camera with 7 views 2 / 5)."""
+    seen: dict[int, list[int]] = {}
+    for c, d in dets.items():
+        for p in d:
+            seen.setdefault(p, []).append(c)
+    count = {c: [0, 0] for c in dets}
+    out = {}
+    for p in sorted(seen, key=lambda p: (min(len(dets[c]) for c in seen[p]), p)):
+        deficit = sum(count[c][0] - count[c][1] for c in seen[p])
+        h = 1 if deficit > 0 else 0
+        out[p] = h
+        for c in seen[p]:
+            count[c][h] += 1
+    return out
+
+
 def _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy):
     """Calibrate on even and on odd board poses; per camera the RMS projection difference
     map (px) between the two, or None when a half leaves a camera under-constrained."""
     halves = []
+    # A half needs the 3 views Zhang's method needs per camera (the full solve needs
+    # min_views); it starts from the full solution, so fewer views than that are fine.
+    need = min(config.min_views, 3)
+    half_of = split_poses(dets)
     for parity in (0, 1):
-        sub = {c: {p: v for p, v in d.items() if p % 2 == parity} for c, d in dets.items()}
-        if any(len(v) < config.min_views for v in sub.values()):
+        sub = {c: {p: v for p, v in d.items() if half_of[p] == parity} for c, d in dets.items()}
+        if any(len(v) < need for v in sub.values()):
             return None
         try:
             halves.append(solve_rig(sub, obj, sizes, model=config.distortion_model, huber_px=config.huber_px,
                                     outlier_factor=config.view_outlier_factor, outlier_px=config.outlier_px,
-                                    min_views=config.min_views, init=sol))
+                                    min_views=need, init=sol))
         except (DisconnectedCameras, CameraFailed):
             return None
     a, b = halves
@@ -375,7 +397,8 @@ def build_result(rig: dict, sol: RigSolution, ex: dict, config: Config) -> Resul
     r.figure("residual_vectors", rep.residual_vectors(names, szs, pxc, rsc), caption="image-space residual vectors")
     r.figure("coverage", rep.coverage(names, szs, pxc), caption="where each camera saw board corners")
     r.figure("uncertainty", rep.uncertainty_maps(names, szs, [ex["unc_maps"][c] for c in range(len(cams))]),
-             caption="projection uncertainty (1 sigma) at the board's median distance")
+             caption="projection uncertainty (1 sigma, worst direction; mrcal's definition: the point held "
+                     "fixed relative to the observed board poses) at the board's median distance")
     obj = spec.object_points()
     nx, ny = spec.squares_x - 1, spec.squares_y - 1
     corner_idx = [0, nx - 1, nx * ny - 1, nx * (ny - 1)]

@@ -125,7 +125,7 @@ def _pixels_per_mm(obj_xy: np.ndarray, img_xy: np.ndarray) -> float:
 
 
 def check_detection(spec: BoardSpec, ids: np.ndarray, corners: np.ndarray, *, min_corners: int,
-                    homography_tol: float, marker_tol: float = 0.06, marker_obj: np.ndarray | None = None,
+                    homography_tol: float, marker_tol: float = 0.035, marker_obj: np.ndarray | None = None,
                     marker_img: np.ndarray | None = None) -> str | None:
     """Reason to reject a detection, or None.
 
@@ -161,7 +161,7 @@ def check_detection(spec: BoardSpec, ids: np.ndarray, corners: np.ndarray, *, mi
 
 
 def detect(img: np.ndarray, spec: BoardSpec, *, min_corners: int = 8, subpix_half_window: int = 11,
-           homography_tol: float = 0.12, marker_tol: float = 0.06) -> Detection:
+           homography_tol: float = 0.12, marker_tol: float = 0.035) -> Detection:
     """Find the board's corners in one decoded image (any depth / channel count)."""
     grey = to_grey8(img)
     if spec.type == "chessboard":
@@ -169,11 +169,27 @@ def detect(img: np.ndarray, spec: BoardSpec, *, min_corners: int = 8, subpix_hal
     return _detect_charuco(grey, spec, min_corners, subpix_half_window, homography_tol, marker_tol)
 
 
-def _subpix(grey: np.ndarray, corners: np.ndarray, half_window: int, spacing_px: float) -> np.ndarray:
-    # The window must stay inside one square, or it locks onto the neighbouring corner.
-    hw = int(max(2, min(half_window, np.floor(0.4 * spacing_px))))
+#: Largest cornerSubPix half window as a fraction of the clear distance from a corner to
+#: the nearest other edge (the next corner on a chessboard, a marker's border on a
+#: ChArUco board): gradients of any edge not through the corner bias the estimate.  On
+#: the synthetic rig's 40/30 mm ChArUco board a window reaching the markers gave 0.47 px
+#: RMS corner error (max 2.9 px) against the truth, 0.6 x the clear margin 0.19 px.
+SUBPIX_REACH = 0.6
+
+
+def subpix_half_window(spec: "BoardSpec", spacing_px: float, half_window: int) -> int:
+    """cornerSubPix half window (px) for corners ``spacing_px`` apart on ``spec``'s board."""
+    if spec.type == "charuco" and spec.marker_mm > 0:
+        clear = spacing_px * (spec.square_mm - spec.marker_mm) / (2.0 * spec.square_mm)
+        return int(max(2, min(half_window, np.floor(SUBPIX_REACH * clear))))
+    # Plain chessboard: the only other edges are the neighbouring corners' squares; 0.4 x
+    # the spacing keeps the window inside the four squares around the corner.
+    return int(max(2, min(half_window, np.floor(0.4 * spacing_px))))
+
+
+def _subpix(grey: np.ndarray, corners: np.ndarray, hw: int) -> np.ndarray:
     c = corners.astype(np.float32).reshape(-1, 1, 2).copy()
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
     cv2.cornerSubPix(grey, c, (hw, hw), (-1, -1), crit)
     return c.reshape(-1, 2).astype(np.float64)
 
@@ -191,7 +207,7 @@ def _detect_chessboard(grey, spec, half_window, homography_tol) -> Detection:
     if not found:
         return Detection(None, None, f"no {pattern[0]}x{pattern[1]} chessboard found")
     c = c.reshape(-1, 2).astype(np.float64)
-    c = _subpix(grey, c, half_window, _min_spacing(c))
+    c = _subpix(grey, c, subpix_half_window(spec, _min_spacing(c), half_window))
     ids = np.arange(spec.n_corners, dtype=np.int32)
     reason = check_detection(spec, ids, c, min_corners=spec.n_corners, homography_tol=homography_tol)
     if reason:
@@ -211,7 +227,7 @@ def _detect_charuco(grey, spec, min_corners, half_window, homography_tol, marker
     ids = ci.ravel().astype(np.int32)
     c = cc.reshape(-1, 2).astype(np.float64)
     if len(c) >= 2:
-        c = _subpix(grey, c, half_window, _min_spacing(c))
+        c = _subpix(grey, c, subpix_half_window(spec, _min_spacing(c), half_window))
     marker_obj = marker_img = None
     if mi is not None and len(mi):
         objs = board.getObjPoints()

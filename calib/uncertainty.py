@@ -5,6 +5,12 @@
   intrinsics (``(9, 9)``: fx, fy, cx, cy, k1, k2, p1, p2, k3; marginal of the bundle
   adjustment's ``sigma^2 (J^T J)^-1``) through the projection of points at depth
   ``depth_mm`` seen along each grid pixel's ray.
+- :func:`projection_uncertainty_frames`: the same map as mrcal defines it, for a point
+  fixed relative to the observed board poses (full covariance of the camera's
+  intrinsics, extrinsics and every board pose); what the stage reports.  The
+  intrinsics-only marginal counts principal-point shifts that a small camera rotation
+  compensates: on the synthetic 24-camera rig (long lenses) it reads 0.9-2.6 px where
+  this one reads 0.04-0.15 px (mrcal on the same detections: <= 0.03 px, rms-stdev).
 - :func:`projection_difference`: how far two calibrations of the same camera put the
   same world point (unproject with A at ``depth_mm``, project with B), ``(gy, gx)`` px;
   used for cross-validation on two halves of the board poses.
@@ -47,6 +53,58 @@ def projection_uncertainty(K: np.ndarray, dist: np.ndarray, cov_intr: np.ndarray
     # Largest eigenvalue of each symmetric 2x2.
     a, b, d = C[:, 0, 0], C[:, 0, 1], C[:, 1, 1]
     lam = 0.5 * (a + d) + np.sqrt(np.maximum(0.25 * (a - d) ** 2 + b * b, 0.0))
+    return np.sqrt(np.maximum(lam, 0.0)).reshape(gy, gx)
+
+
+def projection_uncertainty_frames(ba, c: int, size: tuple[int, int], depth_mm: float,
+                                  gx: int = 24, gy: int = 18) -> np.ndarray:
+    """``(gy, gx)`` worst-direction 1-sigma projection uncertainty (px) of camera ``c`` as
+    mrcal defines it: for a point seen along each grid pixel at ``depth_mm``, held fixed
+    relative to the *board poses* (the physical objects the calibration observed), not
+    relative to the arbitrary gauge.  Following mrcal's "Projection uncertainty" (the
+    reference frame is the mean of the frames' transforms), the point is mapped into every
+    board pose's frame with the solution, mapped back with the perturbed poses and
+    averaged, ``p' = mean_i T_i'(T_i^-1 p)``, then projected by the perturbed camera; the
+    full covariance ``sigma^2 (J^T W J)^-1`` of the camera's intrinsics, its extrinsics and
+    every board pose is propagated through this.  A shift of the principal point that a
+    small rotation of the camera compensates therefore does not count as uncertainty
+    (the intrinsics-only marginal, :func:`projection_uncertainty`, does count it)."""
+    L = ba.layout
+    px = grid_pixels(size, gx, gy)
+    K, d = ba.K[c], np.asarray(ba.dist[c], np.float64)
+    R, t = ba.R[c], ba.t[c]
+    Xc = unproject(px, K, d, depth_mm)                  # camera frame
+    p = (Xc - t) @ R                                    # world (gauge) frame
+    n = len(px)
+    poses = sorted(L["pose"])
+    cols, blocks = [], []
+    # intrinsics (free subset) and the camera's own extrinsics
+    rc = cv2.Rodrigues(np.asarray(R, np.float64))[0]
+    _, J = cv2.projectPoints(p, rc, np.asarray(t, np.float64), K, d)
+    J = J.reshape(n, 2, -1)
+    free = np.where(L["free"])[0]
+    cols.append(L["intr"][c] + np.arange(len(free)))
+    blocks.append(J[:, :, 6 + free])
+    if c in L["extr"]:
+        cols.append(L["extr"][c] + np.arange(6))
+        blocks.append(J[:, :, 0:6])
+    # through the board poses: dq/dp' = dq/dX_cam R, p' = mean_i (R_i b_i + tau_i)
+    _, Jc = cv2.projectPoints(Xc, np.zeros(3), np.zeros(3), K, d)
+    dq_dp = np.einsum("nij,jk->nik", Jc.reshape(n, 2, -1)[:, :, 3:6], R)   # (n, 2, 3)
+    N = len(poses)
+    for q in poses:
+        Rq, tq = ba.board[q]
+        b = (p - tq) @ Rq                                # the point in board q's frame
+        rq = cv2.Rodrigues(np.asarray(Rq, np.float64))[0]
+        jac = cv2.Rodrigues(rq)[1].reshape(3, 3, 3)      # [j, row, col] = dR[row, col] / dr_j
+        dRb = np.einsum("jrc,nc->nrj", jac, b) / N       # (n, 3, 3) d p' / d r_q
+        cols.append(L["pose"][q] + np.arange(6))
+        blocks.append(np.concatenate([np.einsum("nik,nkj->nij", dq_dp, dRb), dq_dp / N], axis=2))
+    idx = np.concatenate(cols)
+    Jq = np.concatenate(blocks, axis=2)                  # (n, 2, m)
+    C = np.einsum("nik,kl,njl->nij", Jq, ba.cov[np.ix_(idx, idx)], Jq)
+    a, bb, dd = C[:, 0, 0], C[:, 0, 1], C[:, 1, 1]
+    lam = 0.5 * (a + dd) + np.sqrt(np.maximum(0.25 * (a - dd) ** 2 + bb * bb, 0.0))
     return np.sqrt(np.maximum(lam, 0.0)).reshape(gy, gx)
 
 

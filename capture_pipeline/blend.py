@@ -45,8 +45,9 @@ def view_weight(cos_theta: np.ndarray, z: np.ndarray, focal: float, edge_dist: n
     return np.where(ok, w, 0.0).astype(np.float32)
 
 
-def sample(img: np.ndarray, px: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``img (H, W, C)`` at ``px (N, 2)`` (x, y pixel-centre coords).
+def sample(img: np.ndarray, px: np.ndarray, cubic: bool = False) -> np.ndarray:
+    """Bilinear (or, with ``cubic``, bicubic: OpenCV's a = -0.75 kernel) samples of
+    ``img (H, W, C)`` at ``px (N, 2)`` (x, y pixel-centre coords).
 
     Out-of-image positions replicate the border (callers zero their weights).
     """
@@ -64,7 +65,8 @@ def sample(img: np.ndarray, px: np.ndarray) -> np.ndarray:
     my = np.pad(px[:, 1].astype(np.float32), (0, pad)).reshape(rows, _REMAP_COLS)
     np.nan_to_num(mx, copy=False)
     np.nan_to_num(my, copy=False)
-    out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = cv2.remap(img, mx, my, cv2.INTER_CUBIC if cubic else cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
     return out.reshape((rows * _REMAP_COLS,) + img.shape[2:])[:n]
 
 

@@ -63,17 +63,19 @@ CALIB_REAL_PRINCIPAL_MAX_PX = 2.0
 CALIB_REAL_RMS_MAX_PX = 0.45
 
 # ---------------------------------------------------------------- texture
-# (filled by stages/texture.py: PSNR/SSIM, seam, flicker thresholds)
+# (used by stages/texture.py's QA and tests/stages/test_texture.py; docs/texture.md)
 #: Accuracy on the synthetic capture over texels two or more cameras see (issue 5): below
 #: ~38 dB errors of a few 8-bit codes become visible in the skin's low-contrast detail.
 TEXTURE_MIN_PSNR_DB = 38.0
 #: Structural similarity over the same texels (issue 5).
 TEXTURE_MIN_SSIM = 0.97
 #: Seams: mean colour step across UV seams at most this multiple of the step between
-#: neighbouring texels inside islands (issue 5); a visible seam line is several times it.
+#: neighbouring texels inside islands at the same places (issue 5; seams.seam_ratio);
+#: a visible seam line is several times it.
 TEXTURE_SEAM_RATIO_MAX = 1.5
 #: Temporal consistency: texel std over time of a static head at most this multiple of
-#: the std that sensor noise alone leaves after averaging the views (issue 5).
+#: the std that sensor noise alone leaves after averaging the views (issue 5; measured
+#: against a plain weighted average of all views of the same frames).
 TEXTURE_FLICKER_RATIO_MAX = 1.2
 #: QA warning: a LightStage head should leave fewer than 40% of the template's island
 #: texels unseen (back of the head under hair, mouth interior, eyeball leftovers).

@@ -35,7 +35,7 @@ from pathlib import Path
 from .errors import ConfigError
 
 RIG_RAW_KINDS = ("session", "rig_dir")
-SUBJECT_RAW_KINDS = ("capture", "meshes", "registration", "template")
+SUBJECT_RAW_KINDS = ("capture", "meshes", "registration", "template", "gt_textures")
 EXECUTORS = ("serial", "process", "dask")
 FILENAME = "workspace.toml"
 

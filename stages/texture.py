@@ -41,12 +41,12 @@ from capture_pipeline import progress
 from capture_pipeline.errors import ConfigError, InputError
 from capture_pipeline.projection import RigCamera, parse_rig, project, vertex_normals
 from capture_pipeline.registry import register
-from capture_pipeline.stage import Chunked, Input, Result, Stage, field_doc
+from capture_pipeline.stage import Chunked, Input, Raw, Result, Stage, field_doc
 from capture_pipeline.texel_map import TexelMap, get_texel_map, interpolate, stored_digest
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps, point_visibility
 
-VERSION = "3"
+VERSION = "5"
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ class Config:
 
     resolution: int = field_doc(2048, "texture width = height in texels (512..8192)")
     geometry_resolution: int = field_doc(
-        2048, "texel grid on which positions, visibility and weights are computed; when "
+        1024, "texel grid on which positions, visibility and weights are computed; when "
               "smaller than resolution they are interpolated bilinearly (pixel positions, "
               "weights) to full resolution")
     cameras: tuple = field_doc((), "camera ids to use (empty: every rig camera in the capture)")
@@ -76,6 +76,9 @@ class Config:
                                      "4 keeps the texel std of a static head within 1.05x "
                                      "of a plain average of all views (2: 1.32x)")
     detail_power: float = field_doc(1.0, "the high-band views are blended with weight^this")
+    cubic: bool = field_doc(True, "sample the full-resolution images (high band) bicubically "
+                                  "(OpenCV a = -0.75) instead of bilinearly: bilinear "
+                                  "interpolation is a low-pass that cost 4.8 dB on the bench")
     gutter: int = field_doc(4, "texels of gutter around every UV island")
     trusted_weight: float = field_doc(1.0, "coverage = min(1, sum over views of "
                                            "cos x fade / this): 1 = one frontal unfaded view")
@@ -138,6 +141,57 @@ def _coarse_coords(tm: TexelMap, G: int, which: np.ndarray) -> np.ndarray:
     return np.stack([(cols + 0.5) * s - 0.5, (rows + 0.5) * s - 0.5], axis=1).astype(np.float32)
 
 
+class _Upsampling:
+    """How full-resolution inside texels relate to the geometry grid (per layout pair,
+    memoised): ``ins`` their compact indices, ``gidx`` the nearest geometry texel of each,
+    ``cg`` their (x, y) positions on the geometry grid (None when the grids coincide) and
+    ``order``/``start``/``count``: inside texels grouped by ``gidx`` (for per-camera
+    selection in time proportional to the texels selected)."""
+
+    def __init__(self, tm: TexelMap, gm: TexelMap):
+        R, G = tm.resolution, gm.resolution
+        self.ins = np.flatnonzero(tm.inside).astype(np.int32)  # int32: 8K has 4e7 texels
+        if G == R:
+            self.gidx = self.ins
+            self.cg = None
+        else:
+            self.cg = _coarse_coords(tm, G, self.ins)
+            lut = np.full(G * G, -1, dtype=np.int64)
+            lut[gm.texel] = np.arange(gm.n)
+            nr = np.clip(np.rint(self.cg[:, 1]).astype(np.int64), 0, G - 1)
+            nc = np.clip(np.rint(self.cg[:, 0]).astype(np.int64), 0, G - 1)
+            self.gidx = np.maximum(lut[nr * G + nc], 0).astype(np.int32)  # -1 cannot happen (gutter rule)
+            del lut, nr, nc
+        self.order = np.argsort(self.gidx, kind="stable").astype(np.int32)
+        self.count = np.bincount(self.gidx, minlength=gm.n)
+        self.start = np.concatenate([[0], np.cumsum(self.count)[:-1]])
+
+    def texels_of(self, g: np.ndarray) -> np.ndarray:
+        """Positions (into ``ins``) of the full-resolution texels of geometry texels ``g``."""
+        c = self.count[g]
+        tot = int(c.sum())
+        ramp = np.arange(tot, dtype=np.int64) - np.repeat(np.cumsum(c) - c, c)
+        return self.order[np.repeat(self.start[g], c) + ramp]
+
+
+_UP: dict = {}
+
+
+def _upsampling(tm: TexelMap, gm: TexelMap) -> _Upsampling:
+    key = (tm.digest, gm.digest)
+    if key not in _UP:
+        _UP.clear()
+        _UP[key] = _Upsampling(tm, gm)
+    return _UP[key]
+
+
+def _top_views(W: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(k, N)`` indices and weights of the ``k`` largest of ``W (V, N)``, best first,
+    ties to the lower view (:func:`capture_pipeline.blend.top_k` on the transpose)."""
+    i, w = top_k(np.ascontiguousarray(W.T), k)
+    return np.ascontiguousarray(i.T), np.ascontiguousarray(w.T)
+
+
 def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
                   face_uvs: np.ndarray, cams: list[RigCamera], read, cfg: Config,
                   store=None) -> FrameTexture:
@@ -145,14 +199,18 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
 
     ``vertices (V, 3)`` mm, ``faces (F, 3)``, packed ``uvs (T, 2)``, ``face_uvs (F, 3)``;
     ``cams`` the cameras to use; ``read(cam_id)`` -> ``(H, W, 3)`` float32 linear camera
-    RGB, or None when that camera's frame is missing.
+    RGB, or None when that camera's frame is missing.  Images are read one camera ahead
+    on a second thread (decoding overlaps sampling; at most two images in memory).
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     timings = {"visibility": 0.0, "decode": 0.0, "sampling": 0.0, "blending": 0.0}
     t0 = time.perf_counter()
     tm, gm = texel_maps(uvs, face_uvs, cfg, store)
+    up = _upsampling(tm, gm)
     timings["texel_map"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    R, G = tm.resolution, gm.resolution
+    G = gm.resolution
     verts = np.asarray(vertices, dtype=np.float32)
     faces = np.asarray(faces, dtype=np.int64)
     P = interpolate(gm, verts, faces)
@@ -163,88 +221,95 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
     # footprint reference: the median camera's focal / distance, so weights are O(1)
     ref = float(np.median([c.focal / np.linalg.norm(c.center - centroid) for c in cams]))
     cos_limit = math.cos(math.radians(cfg.grazing_limit_deg))
-    W = np.zeros((Ng, V), dtype=np.float32)
+    W = np.zeros((V, Ng), dtype=np.float32)
     PX = np.zeros((V, Ng, 2), dtype=np.float32)
     trust = np.zeros(Ng, dtype=np.float32)
     Pc = [np.ascontiguousarray(P[:, i]) for i in range(3)]
     Nc = [np.ascontiguousarray(Nrm[:, i]) for i in range(3)]
+    PX.fill(-1e6)
     for v, cam in enumerate(cams):
-        maps = camera_maps(verts, faces, cam, cfg.depth_scale, cfg.discontinuity_rel)
-        px, z = project(P, cam)
-        vis, ed = point_visibility(maps, px, z, cfg.depth_eps_rel)
+        # texels facing the camera within the grazing limit first (exact: the weight is 0
+        # elsewhere), then projection and the depth test for those only
         C = cam.center.astype(np.float32)
         dx, dy, dz = C[0] - Pc[0], C[1] - Pc[1], C[2] - Pc[2]
         cos = (Nc[0] * dx + Nc[1] * dy + Nc[2] * dz) / np.sqrt(dx * dx + dy * dy + dz * dz)
-        W[:, v] = view_weight(cos, z, cam.focal, ed, vis, cos_power=cfg.cos_power,
-                              footprint_power=cfg.footprint_power, ref_scale=ref,
-                              fade_px=cfg.fade_px, cos_limit=cos_limit)
-        seen = W[:, v] > 0
-        trust[seen] += np.clip(cos[seen], 0, 1) * smoothstep(ed[seen] / cfg.fade_px)
-        PX[v] = np.nan_to_num(px, nan=-1e6)
+        del dx, dy, dz
+        idx = np.flatnonzero(cos > cos_limit)
+        if idx.size == 0:
+            continue
+        cos = cos[idx]
+        maps = camera_maps(verts, faces, cam, cfg.depth_scale, cfg.discontinuity_rel)
+        px, z = project(P[idx], cam)
+        vis, ed = point_visibility(maps, px, z, cfg.depth_eps_rel)
+        w = view_weight(cos, z, cam.focal, ed, vis, cos_power=cfg.cos_power,
+                        footprint_power=cfg.footprint_power, ref_scale=ref,
+                        fade_px=cfg.fade_px, cos_limit=cos_limit)
+        W[v, idx] = w
+        trust[idx] += np.where(w > 0, np.clip(cos, 0, 1) * smoothstep(ed / cfg.fade_px), 0)
+        np.nan_to_num(px, copy=False, nan=-1e6)
+        PX[v, idx] = px
     timings["visibility"] += time.perf_counter() - t0
 
-    # full-resolution texels (inside islands); gutter texels copy from their source later
     t0 = time.perf_counter()
-    ins = np.flatnonzero(tm.inside)
-    if G == R:
-        gidx = ins
-        cg = None
-    else:
-        cg = _coarse_coords(tm, G, ins)
-        lut = np.full(G * G, -1, dtype=np.int64)
-        lut[gm.texel] = np.arange(gm.n)
-        nr = np.clip(np.rint(cg[:, 1]).astype(np.int64), 0, G - 1)
-        nc = np.clip(np.rint(cg[:, 0]).astype(np.int64), 0, G - 1)
-        gidx = lut[nr * G + nc]
-        if (gidx < 0).any():  # cannot happen with the gutter rule; guard anyway
-            gidx = np.where(gidx < 0, 0, gidx)
-
-    K = cfg.detail_views if cfg.band_level > 0 else V
-    topi, topw = top_k(W, K)
-    has = topw > 0
-    view_count = (W > 0).sum(axis=1).astype(np.uint8)
-    weight_sum = W.sum(axis=1)
-    dominant = np.where(has[:, 0], topi[:, 0], -1).astype(np.int16)
-    top_full = np.where(has, topi, -1)[gidx]  # (n_in, K)
-    n_in = ins.size
     L = cfg.band_level
+    K = min(cfg.detail_views, V) if L > 0 else 1
+    topi, topw = _top_views(W, K)
+    view_count = (W > 0).sum(axis=0).astype(np.uint8)
+    weight_sum = W.sum(axis=0)
+    dominant = np.where(topw[0] > 0, topi[0], -1).astype(np.int16)
+    n_in = up.ins.size
     Lnum = np.zeros((Ng, 3), dtype=np.float32)
     Lden = np.zeros(Ng, dtype=np.float32)
-    Hnum = np.zeros((n_in, 3), dtype=np.float32)
-    Hden = np.zeros(n_in, dtype=np.float32)
+    Hnum = np.zeros((n_in, 3), dtype=np.float32) if L > 0 else None
+    Hden = np.zeros(n_in, dtype=np.float32) if L > 0 else None
+    topi = np.where(topw > 0, topi, -1)
     timings["blending"] += time.perf_counter() - t0
 
-    for v, cam in enumerate(cams):
-        sel_f = np.flatnonzero((top_full == v).any(axis=1))
-        wv = W[:, v]
-        sel_g = np.flatnonzero(wv > 0)
-        if sel_g.size == 0 and sel_f.size == 0:
-            continue
-        t0 = time.perf_counter()
-        img = read(cam.id)
-        timings["decode"] += time.perf_counter() - t0
-        if img is None:
-            raise InputError(f"camera {cam.id}: frame missing although weights were computed")
-        t0 = time.perf_counter()
-        img = np.ascontiguousarray(img, dtype=np.float32)
-        low_img = lowpass_pyramid(img, L) if L > 0 else img
-        c = colour_correct(sample(low_img, to_level(PX[v, sel_g], L)), cam.colour)
-        Lnum[sel_g] += wv[sel_g, None] * c
-        Lden[sel_g] += wv[sel_g]
-        if L > 0 and sel_f.size:
-            if cg is None:
-                pxf = PX[v, gidx[sel_f]]
-                wf = wv[gidx[sel_f]]
-            else:
-                dense = gm.scatter(np.concatenate([PX[v], wv[:, None]], axis=1), dtype=np.float32)
-                up = sample(dense, cg[sel_f])
-                pxf, wf = up[:, :2], up[:, 2]
-            hi = sample(img, pxf) - sample(low_img, to_level(pxf, L))
-            hi = colour_correct(hi, cam.colour, offset=False)
-            wf = np.power(np.maximum(wf, 0), cfg.detail_power)
-            Hnum[sel_f] += wf[:, None] * hi
-            Hden[sel_f] += wf
-        timings["sampling"] += time.perf_counter() - t0
+    todo = [v for v in range(V) if (W[v] > 0).any()]
+    pool = ThreadPoolExecutor(max_workers=1)
+    fut = pool.submit(read, cams[todo[0]].id) if todo else None
+    try:
+        for j, v in enumerate(todo):
+            cam = cams[v]
+            t0 = time.perf_counter()
+            img = fut.result()
+            fut = pool.submit(read, cams[todo[j + 1]].id) if j + 1 < len(todo) else None
+            timings["decode"] += time.perf_counter() - t0
+            if img is None:
+                raise InputError(f"camera {cam.id}: frame missing although weights were computed")
+            t0 = time.perf_counter()
+            img = np.ascontiguousarray(img, dtype=np.float32)
+            low_img = lowpass_pyramid(img, L) if L > 0 else img
+            wv = W[v]
+            sel_g = np.flatnonzero(wv > 0)
+            c = colour_correct(sample(low_img, to_level(PX[v, sel_g], L)), cam.colour)
+            Lnum[sel_g] += wv[sel_g, None] * c
+            Lden[sel_g] += wv[sel_g]
+            if L > 0:
+                sel_f = up.texels_of(np.flatnonzero((topi == v).any(axis=0)))
+                if sel_f.size:
+                    if up.cg is None:
+                        g = up.gidx[sel_f]
+                        pxf, wf = PX[v, g], wv[g]
+                    else:  # positions and weights bilinear from the geometry grid
+                        dense = gm.scatter(np.concatenate([PX[v], wv[:, None]], axis=1),
+                                           dtype=np.float32)
+                        u = sample(dense, up.cg[sel_f])
+                        del dense
+                        pxf, wf = u[:, :2], u[:, 2]
+                    hi = sample(img, pxf, cubic=cfg.cubic)
+                    hi -= sample(low_img, to_level(pxf, L))
+                    hi = colour_correct(hi, cam.colour, offset=False)
+                    if cfg.detail_power != 1.0:
+                        wf = np.power(np.maximum(wf, 0), cfg.detail_power)
+                    else:
+                        wf = np.maximum(wf, 0)
+                    Hnum[sel_f] += wf[:, None] * hi
+                    Hden[sel_f] += wf
+            del img, low_img
+            timings["sampling"] += time.perf_counter() - t0
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
     t0 = time.perf_counter()
     seen = Lden > 0
@@ -255,19 +320,22 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
     known = np.zeros(G * G, dtype=bool)
     known[gm.texel[seen]] = True
     low_d = fill_nearest(gm.scatter(low, dtype=np.float32), known.reshape(G, G))
-    if cg is None:
-        rgb = low_d.reshape(-1, 3)[tm.texel[ins]]
-        cov = cover_g[gidx]
+    if up.cg is None:
+        rgb = low_d.reshape(-1, 3)[tm.texel[up.ins]]
+        cov = cover_g[up.gidx]
     else:
-        rgb = sample(low_d, cg)
-        cov = sample(gm.scatter(cover_g[:, None], dtype=np.float32), cg).reshape(-1)
+        rgb = sample(low_d, up.cg)
+        cov = sample(gm.scatter(cover_g[:, None], dtype=np.float32), up.cg).reshape(-1)
     if L > 0:
-        ok = Hden > 0
-        rgb[ok] += Hnum[ok] / Hden[ok, None]
+        np.maximum(Hden, 1e-30, out=Hden)
+        Hnum /= Hden[:, None]   # 0 where no detail view (Hnum is 0 there too)
+        rgb += Hnum
+        del Hnum, Hden
     out_rgb = np.zeros((tm.n, 3), dtype=np.float32)
     out_cov = np.zeros(tm.n, dtype=np.float32)
-    out_rgb[ins] = rgb
-    out_cov[ins] = cov
+    out_rgb[up.ins] = rgb
+    out_cov[up.ins] = cov
+    del rgb, cov
     out_rgb = out_rgb[tm.src]
     out_cov = out_cov[tm.src]
     timings["blending"] += time.perf_counter() - t0
@@ -553,7 +621,43 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
         for name, (u, v) in CROPS.items():
             res.figure(f"crop_{name}", encode_png(to_srgb8(_crop(tex, u, v, 256))),
                        caption=f"100% crop ({name}) of frame {qa}")
+        gt_dir = inputs.get("gt_textures")
+        if gt_dir is not None:
+            _gt_qa(res, gt_dir, qa, tex, qa_stats, island)
     return res
+
+
+def _gt_qa(res: Result, gt_dir, qa: int, tex: np.ndarray, stats: np.ndarray,
+           island: np.ndarray) -> None:
+    """Error map and PSNR/SSIM of the QA frame against a ground-truth texture folder
+    (``<frame:06d>.exr`` in this stage's layout and colour space, e.g. a synthetic
+    capture's gt/textures), over island texels two or more cameras see."""
+    import cv2
+
+    from capture_pipeline.exchange.images import decode_image, encode_png
+    from capture_pipeline.seams import masked_psnr, masked_ssim
+
+    name = f"{qa:06d}.exr"
+    if not gt_dir.exists(name):
+        raise InputError(f"{gt_dir.location}: ground-truth texture {name} (QA frame {qa}) is missing")
+    gt = decode_image(gt_dir.read_bytes(name), ".exr", f"{gt_dir.location}/{name}")[:, :, :3]
+    R = tex.shape[0]
+    if gt.shape[:2] != (R, R):
+        gt = cv2.resize(gt.astype(np.float32), (R, R), interpolation=cv2.INTER_AREA)
+    vc = cv2.resize(stats[:, :, 0], (R, R), interpolation=cv2.INTER_NEAREST)
+    m = island & (vc >= 2)
+    if not m.any():
+        return
+    t = tex[:, :, :3].astype(np.float32)
+    g = gt.astype(np.float32)
+    res.metric("gt_psnr_db", masked_psnr(t, g, m), unit="dB", headline=True,
+               label="PSNR against the ground-truth texture (QA frame, texels seen twice or more)")
+    res.metric("gt_ssim", masked_ssim(t, g, m), label="SSIM against the ground-truth texture (same texels)")
+    err = np.abs(t - g).mean(axis=2)
+    err[~m] = 0
+    res.figure("gt_error", encode_png(_colormap(cv2.resize(err, (min(R, 1024),) * 2,
+                                                          interpolation=cv2.INTER_AREA) / 0.05)),
+               caption=f"|texture - ground truth| (mean over RGB, linear; white = 0.05) of frame {qa}")
 
 
 #: 100% crop centres (packed UV) in the ICT layout: eye, lips, cheek (from the template's
@@ -590,7 +694,8 @@ def _camera_colours(dom: np.ndarray) -> np.ndarray:
 register(Stage(
     name="texture", level="subject",
     inputs=(Input("ingest"), Input("rig", sources=("calibrate", "import_rig")),
-            Input("meshes", sources=("track", "import_meshes"))),
+            Input("meshes", sources=("track", "import_meshes")),
+            Raw("gt_textures", optional=True)),
     config=Config, version=VERSION,
     chunked=Chunked(n_frames=_n_frames, run_chunk=run_chunk, finalize=finalize,
                     chunk_frames=CHUNK_FRAMES),

@@ -136,3 +136,39 @@ def test_disconnected_cameras_are_named():
     with pytest.raises(DisconnectedCameras) as exc:
         solve_rig(dets, OBJ, {c: cams[c]["size"] for c in cams})
     assert exc.value.cams == [2, 3]
+
+
+def test_frames_projection_uncertainty_matches_monte_carlo():
+    """calib.uncertainty.projection_uncertainty_frames (mrcal's definition: a point fixed
+    relative to the observed board poses) predicts the spread of that point's projection
+    over re-calibrations with fresh pixel noise: the median ratio of the observed to the
+    predicted worst-direction sigma over the image is within [0.6, 1.6] (12 trials)."""
+    from calib.uncertainty import grid_pixels, projection_uncertainty_frames, unproject
+    from capture_pipeline.camera import project
+
+    cams = make_rig(3, seed=11)
+    clean, board = make_observations(cams, OBJ, n_poses=16, noise_px=0.0, seed=12)
+    rng = np.random.default_rng(13)
+    size, c, depth, noise = cams[1]["size"], 1, 1200.0, 0.2
+    px = grid_pixels(size, 8, 6)
+    cam = cams[c]
+    p_true = (unproject(px, cam["K"], cam["dist"], depth) - cam["t"]) @ cam["R"]
+    b = {p: (p_true - tb) @ Rb for p, (Rb, tb) in board.items()}   # the point in each board's frame
+    qs, pred = [], None
+    for k in range(13):
+        dets = {cc: {p: (ids, uv + rng.normal(0, noise, uv.shape)) for p, (ids, uv) in d.items()}
+                for cc, d in clean.items()}
+        sol = solve_rig(dets, OBJ, {cc: cams[cc]["size"] for cc in cams})
+        if k == 0:
+            pred = projection_uncertainty_frames(sol.ba, c, size, depth, 8, 6).ravel()
+            continue
+        poses = sorted(sol.ba.board)
+        pw = np.mean([b[p] @ sol.ba.board[p][0].T + sol.ba.board[p][1] for p in poses], axis=0)
+        q, _ = project(pw, sol.ba.K[c], sol.ba.dist[c], sol.ba.R[c], sol.ba.t[c])
+        qs.append(q)
+    qs = np.array(qs)                                   # (trials, n, 2)
+    d = qs - qs.mean(0)
+    C = np.einsum("tni,tnj->nij", d, d) / (len(qs) - 1)
+    lam = np.linalg.eigvalsh(C)[:, -1]
+    ratio = np.sqrt(lam) / pred
+    assert 0.6 < np.median(ratio) < 1.6, (np.median(ratio), pred.mean())

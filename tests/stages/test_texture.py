@@ -72,7 +72,7 @@ def _texture(view, f: int) -> np.ndarray:
 def gt_run(tmp_path_factory):
     root = _synth()
     store = Store(str(tmp_path_factory.mktemp("tex") / "store"))
-    view = run_stage("texture", _raws(root), store, overrides=OV)
+    view = run_stage("texture", _raws(root, gt_textures=root / "gt" / "textures"), store, overrides=OV)
     return root, store, view
 
 
@@ -127,6 +127,9 @@ def test_outputs_schema(gt_run):
     for fig in ("coverage", "dominant_camera", "flicker", "crop_eye", "crop_lips", "crop_cheek"):
         assert f"qa/figures/{fig}.png" in members
     assert "texel_map.npz" in members, "the shared texel map is referenced from the store"
+    # optional ground truth (raw input gt_textures): error map and PSNR / SSIM in the QA
+    assert "qa/figures/gt_error.png" in members
+    assert m["gt_psnr_db"]["value"] > TEXTURE_MIN_PSNR_DB - 3 and m["gt_ssim"]["value"] > 0.9
 
 
 def test_seams_no_larger_than_interior_steps(gt_run):
@@ -143,7 +146,7 @@ def test_rerun_is_a_cache_hit(gt_run, tmp_path):
     """The same inputs and config again: the same artifact, nothing new in the store."""
     root, store, view = gt_run
     before = store_snapshot(Path(store.backend.root))
-    again = run_stage("texture", _raws(root), store, overrides=OV)
+    again = run_stage("texture", _raws(root, gt_textures=root / "gt" / "textures"), store, overrides=OV)
     assert again.id == view.id
     assert store_snapshot(Path(store.backend.root)) == before
 
