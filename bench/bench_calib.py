@@ -129,6 +129,7 @@ oi = dict(intrinsics=d["intrinsics"].copy(), extrinsics_rt_fromref=d["extrinsics
           do_optimize_intrinsics_core=True, do_optimize_intrinsics_distortions=True,
           do_optimize_extrinsics=True, do_optimize_frames=True, do_optimize_calobject_warp=False,
           do_apply_outlier_rejection=not plain, do_apply_regularization=not plain, verbose=False)
+missing = int((oi["observations_board"][..., 2] < 0).sum())   # corners the detector did not give
 t0 = time.perf_counter()
 stats = mrcal.optimize(**oi)
 dt = time.perf_counter() - t0
@@ -157,7 +158,7 @@ for name in ("ours", "chained"):
     cmp[name] = dict(diff_px_rms=diffs, ratio=ratios)
 out = dict(seconds=dt, compare=cmp, rms_px=float(stats["rms_reproj_error__pixels"]),
            intrinsics=oi["intrinsics"].tolist(), extrinsics=oi["extrinsics_rt_fromref"].tolist(),
-           outliers=int((oi["observations_board"][..., 2] < 0).sum()), uncertainty_px=unc,
+           outliers=int((oi["observations_board"][..., 2] < 0).sum()) - missing, uncertainty_px=unc,
            version=getattr(mrcal, "__version__", "2.x"),
            peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 json.dump(out, open(sys.argv[2], "w"))

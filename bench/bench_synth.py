@@ -20,6 +20,7 @@ threads plus open3d's own).
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -93,11 +94,20 @@ def main(names: list[str] | None = None) -> None:
         print(f"[bench_synth] {name} ...", file=sys.stderr, flush=True)
         res[name] = run_scenario(name)
         print(f"[bench_synth] {name}: {res[name]}", file=sys.stderr, flush=True)
+    report(res)
+
+
+def report(res: dict) -> None:
+    """Write bench/results/synth.json from scenario results (as ``_child`` returns them)."""
     if "eighth" in res:
         res["eighth"]["target_s"] = TARGET_EIGHTH_S
         res["eighth"]["meets_target"] = res["eighth"]["total_s"] < TARGET_EIGHTH_S
-    write("synth", {"scenarios": res,
-                    "note": "wall times on this machine; the run shares its cores with any other load"})
+        # CPU seconds the render used: on 2 otherwise idle cores its wall time is at most this
+        res["eighth"]["cpu_within_target"] = res["eighth"]["total_cpu_s"] < TARGET_EIGHTH_S
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    write("synth", {"scenarios": res, "load_average_1min_at_end": load,
+                    "note": "wall times on this machine include waiting for CPUs shared with other "
+                            "load (see load_average); total_cpu_s is the CPU the render itself used"})
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from capture_pipeline import thresholds as TH
@@ -31,13 +30,12 @@ from capture_pipeline.stage import Raw, Result, Stage, field_doc
 
 from . import colour as col
 from . import report as rep
-from .bundle import rodrigues
 from .intrinsics import MODELS
 from .solve import CameraFailed, DisconnectedCameras, RigSolution, solve_rig
 from .targets import BoardSpec, detect
-from .uncertainty import projection_difference, projection_uncertainty_frames
+from .uncertainty import projection_difference_implied, projection_uncertainty_frames
 
-VERSION = "1"
+VERSION = "2"
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")
 
 
@@ -234,8 +232,9 @@ def split_poses(dets: dict) -> dict[int, int]:
 
 
 def _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy):
-    """Calibrate on even and on odd board poses; per camera the RMS projection difference
-    map (px) between the two, or None when a half leaves a camera under-constrained."""
+    """Calibrate on two halves of the board poses (split_poses); per camera the projection
+    difference map (px) between the two after the implied rotation (mrcal's
+    cross-validation), or None when a half leaves a camera under-constrained."""
     halves = []
     # A half needs the 3 views Zhang's method needs per camera (the full solve needs
     # min_views); it starts from the full solution, so fewer views than that are fine.
@@ -252,8 +251,8 @@ def _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy):
         except (DisconnectedCameras, CameraFailed):
             return None
     a, b = halves
-    return {c: projection_difference((a.ba.K[c], a.ba.dist[c], a.ba.R[c], a.ba.t[c]),
-                                     (b.ba.K[c], b.ba.dist[c], b.ba.R[c], b.ba.t[c]), sizes[c], depth[c], gx, gy)
+    return {c: projection_difference_implied((a.ba.K[c], a.ba.dist[c]), (b.ba.K[c], b.ba.dist[c]),
+                                             sizes[c], depth[c], gx, gy)
             for c in dets}
 
 
@@ -343,7 +342,7 @@ def build_result(rig: dict, sol: RigSolution, ex: dict, config: Config) -> Resul
     if ex["cross"] is not None:
         cv = [float(np.sqrt(np.mean(ex["cross"][c] ** 2))) for c in range(len(cams))]
         r.metric("crossval_px_max", max(cv), threshold=TH.CALIB_CROSSVAL_MAX_PX, unit="px",
-                 label="worst camera cross-validation difference (two halves of the board poses)", headline=True)
+                 label="worst camera cross-validation difference (two halves of the board poses, implied rotation fitted)", headline=True)
     else:
         cv = [None] * len(cams)
         r.metric("crossval_px_max", "n/a", label="cross-validation skipped (too few poses per half)")

@@ -11,6 +11,9 @@
   intrinsics-only marginal counts principal-point shifts that a small camera rotation
   compensates: on the synthetic 24-camera rig (long lenses) it reads 0.9-2.6 px where
   this one reads 0.04-0.15 px (mrcal on the same detections: <= 0.03 px, rms-stdev).
+- :func:`projection_difference_implied`: the same after fitting the rotation implied
+  between the two solves' camera frames (mrcal's ``projection_diff``): what the stage's
+  cross-validation reports.
 - :func:`projection_difference`: how far two calibrations of the same camera put the
   same world point (unproject with A at ``depth_mm``, project with B), ``(gy, gx)`` px;
   used for cross-validation on two halves of the board poses.
@@ -119,4 +122,25 @@ def projection_difference(camA: tuple, camB: tuple, size: tuple[int, int], depth
     Xw = (Xc - tA) @ RA  # R^T (x - t), row form
     rv = cv2.Rodrigues(np.asarray(RB, np.float64))[0]
     q, _ = cv2.projectPoints(Xw, rv, np.asarray(tB, np.float64), KB, np.asarray(dB, np.float64))
+    return np.linalg.norm(q.reshape(-1, 2) - px, axis=1).reshape(gy, gx)
+
+
+def projection_difference_implied(intrA: tuple, intrB: tuple, size: tuple[int, int], depth_mm: float,
+                                  gx: int = 24, gy: int = 18) -> np.ndarray:
+    """``(gy, gx)`` pixel difference between two calibrations' intrinsics ``(K, dist)`` of
+    one camera after fitting the rotation implied between their camera frames, as mrcal's
+    ``projection_diff`` does for cross-validation: neither solve's camera frame is
+    physically pinned, so a principal-point shift that a small rotation undoes is no
+    difference.  Rays of a grid of pixels under A and under B are aligned by the
+    least-squares rotation (Kabsch), then A's points at ``depth_mm`` projected by B."""
+    KA, dA = intrA
+    KB, dB = intrB
+    px = grid_pixels(size, gx, gy)
+    Xa = unproject(px, KA, dA, depth_mm)
+    Xb = unproject(px, KB, dB, depth_mm)
+    a = Xa / np.linalg.norm(Xa, axis=1, keepdims=True)
+    b = Xb / np.linalg.norm(Xb, axis=1, keepdims=True)
+    U, _, Vt = np.linalg.svd(b.T @ a)
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt   # b ~ R a
+    q, _ = cv2.projectPoints(Xa @ R.T, np.zeros(3), np.zeros(3), KB, np.asarray(dB, np.float64))
     return np.linalg.norm(q.reshape(-1, 2) - px, axis=1).reshape(gy, gx)

@@ -282,7 +282,9 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
             low_img = lowpass_pyramid(img, L) if L > 0 else img
             wv = W[v]
             sel_g = np.flatnonzero(wv > 0)
-            c = colour_correct(sample(low_img, to_level(PX[v, sel_g], L)), cam.colour)
+            # L = 0: a plain average of the full images, sampled like the high band
+            c = colour_correct(sample(low_img, to_level(PX[v, sel_g], L), cubic=cfg.cubic and L == 0),
+                               cam.colour)
             Lnum[sel_g] += wv[sel_g, None] * c
             Lden[sel_g] += wv[sel_g]
             if L > 0:

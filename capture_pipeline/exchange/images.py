@@ -3,8 +3,9 @@
 Arrays are ``(H, W, C)`` with C in {1, 3, 4} (a ``(H, W)`` array is one channel), row 0
 at the top, channels in standard RGB(A) order (OpenCV's BGR order is handled here and
 never leaks out).  PNG/JPEG hold ``uint8``/``uint16`` values; EXR holds linear float
-values, read back as ``float32``.  EXR files are written tiled 64x64 with ZIP
-compression and without a ``DateTime`` attribute, so equal arrays give equal bytes.
+values, read back as ``float32``.  EXR files are written (with the OpenEXR bindings, in
+memory) tiled 64x64 with ZIP compression and only the required header attributes (no
+``DateTime``), so equal arrays give equal bytes.
 
 sRGB transfer functions follow IEC 61966-2-1:1999 (the piecewise curve with the linear
 toe below 0.0031308 / 0.04045).

@@ -138,6 +138,7 @@ def test_disconnected_cameras_are_named():
     assert exc.value.cams == [2, 3]
 
 
+@pytest.mark.slow
 def test_frames_projection_uncertainty_matches_monte_carlo():
     """calib.uncertainty.projection_uncertainty_frames (mrcal's definition: a point fixed
     relative to the observed board poses) predicts the spread of that point's projection
@@ -147,7 +148,7 @@ def test_frames_projection_uncertainty_matches_monte_carlo():
     from capture_pipeline.camera import project
 
     cams = make_rig(3, seed=11)
-    clean, board = make_observations(cams, OBJ, n_poses=16, noise_px=0.0, seed=12)
+    clean, board = make_observations(cams, OBJ, n_poses=30, noise_px=0.0, seed=12)
     rng = np.random.default_rng(13)
     size, c, depth, noise = cams[1]["size"], 1, 1200.0, 0.2
     px = grid_pixels(size, 8, 6)
@@ -171,4 +172,5 @@ def test_frames_projection_uncertainty_matches_monte_carlo():
     C = np.einsum("tni,tnj->nij", d, d) / (len(qs) - 1)
     lam = np.linalg.eigvalsh(C)[:, -1]
     ratio = np.sqrt(lam) / pred
+    print("median observed/predicted", np.median(ratio), "predicted mean px", pred.mean())
     assert 0.6 < np.median(ratio) < 1.6, (np.median(ratio), pred.mean())

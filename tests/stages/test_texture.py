@@ -263,8 +263,9 @@ def test_temporal_flicker_of_a_static_head(tmp_path):
     averaging the views.
 
     Reference ("sensor noise after averaging the views"): the same frames through the
-    same projection, visibility and weights, blended as a plain weighted mean of every
-    view that sees the texel (band_level = 0), which is the noise of averaging the views;
+    same projection, visibility, weights and image interpolation (bicubic), blended as a
+    plain weighted mean of every view that sees the texel (band_level = 0), which is the
+    noise of averaging the views;
     the default band-split blend takes its high band from the best views only and must
     not be noisier than 1.2x that.  Both are compared by the median over texels seen by
     two or more cameras (eyeballs excluded) of the per-texel std over 8 frames (ddof 1).
