@@ -513,7 +513,9 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     fsum = fsq = None
     timings = []
     store = getattr(inputs["meshes"], "store", None)
+    t0 = time.perf_counter()
     tm, _ = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
+    res.timing("texel_map", time.perf_counter() - t0)  # build, or read from the store
     island = tm.scatter(np.ones(tm.n, bool), fill=False)
     for f in progress.track(frames, f"texture frames {frames.start}-{frames.stop - 1}"):
         avail = [c for c in cams if reader.available(c.id, f)]
