@@ -11,7 +11,9 @@ Peers:
   OPENCV5, flat board, its outlier rejection and regularisation), seeded with the chained
   solution, run in a subprocess by ``/usr/bin/python3`` on exported arrays; its own
   projection uncertainty (``mrcal.projection_uncertainty``, rms-stdev) at the board's
-  median distance is the yardstick for the intrinsics comparison.
+  median distance is the yardstick for the intrinsics comparison (``mrcal.projection_diff``,
+  implied transform fitted).  Run twice: with mrcal's defaults, and "plain" (no outlier
+  rejection, no regularisation: the least-squares problem ours solves).
 
 Reported: per method the worst / RMS camera-centre (mm) and orientation (deg) errors
 against ground truth after the rigid gauge alignment (calib.evaluate), worst focal error,

@@ -226,6 +226,7 @@ def test_mesh_sequence_in_another_topology(gt_run, tmp_path):
 
 # ---------------------------------------------------------------- CLI
 
+@pytest.mark.slow
 def test_cli_end_to_end(gt_run, tmp_path):
     """`capture-pipeline texture CAPTURE --rig RIG --meshes DIR --out OUT --resolution 512
     --frames 1:3` writes one EXR and one PNG preview per frame under OUT and exits 0;
