@@ -280,6 +280,8 @@ def texture(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (C
             out: Path = typer.Option(..., help="output folder (one EXR + PNG preview per frame)"),
             resolution: Optional[int] = typer.Option(None, help="texture size (512 ... 8192)"),
             frames: Optional[str] = typer.Option(None, help="frame range A:B (B exclusive)"),
+            gt_textures: Optional[Path] = typer.Option(None, "--gt-textures",
+                                                       help="ground-truth textures <frame>.exr (synthetic captures' gt/textures): adds an error map and PSNR/SSIM to the report"),
             store: Optional[str] = StoreOpt, set_: Optional[List[str]] = typer.Option(None, "--set", help="config KEY=VALUE")):
     """Project the views into the template's UV layout for every frame."""
     ov = _parse_set(set_, "texture")
@@ -292,7 +294,8 @@ def texture(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (C
         except ValueError:
             raise ConfigError(f"--frames {frames}: expected A:B with integers") from None
         t["frames"] = [a, b]
-    _standalone("texture", {"capture": capture_dir, "rig_dir": rig, "meshes": meshes}, out, store, ov)
+    raws = {"capture": capture_dir, "rig_dir": rig, "meshes": meshes, "gt_textures": gt_textures}
+    _standalone("texture", raws, out, store, ov)
 
 
 @app.command()

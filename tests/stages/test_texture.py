@@ -253,6 +253,12 @@ def test_cli_end_to_end(gt_run, tmp_path):
     bad[bad.index("1:3")] = "1:30"
     p3 = subprocess.run(bad, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert p3.returncode == 2 and "texture.frames" in p3.stderr
+    # --gt-textures adds the ground-truth comparison to the report (a headline metric)
+    p4 = subprocess.run(args + ["--gt-textures", str(root / "gt" / "textures")], capture_output=True,
+                        text=True, env=env, cwd=ROOT, timeout=600)
+    assert p4.returncode == 0, p4.stderr
+    psnr = [ln for ln in p4.stdout.splitlines() if ln.strip().startswith("gt_psnr_db:")]
+    assert psnr and float(psnr[0].split()[1]) >= TEXTURE_MIN_PSNR_DB, p4.stdout
 
 
 # ---------------------------------------------------------------- temporal consistency
