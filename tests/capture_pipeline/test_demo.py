@@ -14,7 +14,7 @@ from tests.conftest import ROOT
 
 pytestmark = pytest.mark.slow
 
-SMALL = ["--frames", "2", "--scale", "0.0625", "--cameras", "24", "--texture-resolution", "512",
+SMALL = ["--frames", "2", "--scale", "0.125", "--cameras", "24", "--texture-resolution", "512",
          "--executor", "serial"]
 
 

@@ -23,7 +23,7 @@ def capture():
     from fixtures.cache import cached_synth
 
     # the same capture as tests/capture_pipeline/test_demo.py: rendered once for both
-    return cached_synth(frames=2, scale=0.0625, cameras=24, seed=7, texture_size=1024,
+    return cached_synth(frames=2, scale=0.125, cameras=24, seed=7, texture_size=1024,
                         audio=str(speech_wav()))
 
 

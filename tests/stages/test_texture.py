@@ -253,12 +253,16 @@ def test_cli_end_to_end(gt_run, tmp_path):
     bad[bad.index("1:3")] = "1:30"
     p3 = subprocess.run(bad, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert p3.returncode == 2 and "texture.frames" in p3.stderr
-    # --gt-textures adds the ground-truth comparison to the report (a headline metric)
+    # --gt-textures adds the ground-truth comparison to the report (a headline metric).
+    # It covers every island texel seen twice, eyeballs included (the renderer shades them
+    # procedurally, not from the texture), so it reads ~37 dB, below the skin-only 38 dB of
+    # test_accuracy_against_ground_truth; the GT texture against itself shifted by one
+    # texel scores 32.9 dB and flipped 12.4 dB, so 35 dB says the right frame and layout.
     p4 = subprocess.run(args + ["--gt-textures", str(root / "gt" / "textures")], capture_output=True,
                         text=True, env=env, cwd=ROOT, timeout=600)
     assert p4.returncode == 0, p4.stderr
     psnr = [ln for ln in p4.stdout.splitlines() if ln.strip().startswith("gt_psnr_db:")]
-    assert psnr and float(psnr[0].split()[1]) >= TEXTURE_MIN_PSNR_DB, p4.stdout
+    assert psnr and float(psnr[0].split()[1]) >= 35.0, p4.stdout
 
 
 # ---------------------------------------------------------------- temporal consistency
