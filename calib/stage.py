@@ -35,7 +35,7 @@ from .solve import CameraFailed, DisconnectedCameras, RigSolution, solve_rig
 from .targets import BoardSpec, detect
 from .uncertainty import projection_difference_implied, projection_uncertainty_frames
 
-VERSION = "2"
+VERSION = "3"  # 3: rig in the session's world frame when session.json has one
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")
 
 
@@ -79,7 +79,36 @@ def read_session(folder) -> dict:
     if s.get("transfer", "srgb") not in ("srgb", "linear"):
         raise InputError(f"{where}: 'transfer' must be 'srgb' or 'linear', found {s.get('transfer')!r}")
     s["board_spec"] = BoardSpec.from_json(s.get("board"), f"{where} board")
+    w = s.get("world")
+    if w is not None:
+        try:
+            k = w["board_pose"]
+            A = np.asarray(w["world_from_board"], dtype=np.float64)
+            ok = isinstance(k, int) and k >= 0 and A.shape in ((3, 4), (4, 4)) and np.isfinite(A).all()
+            ok = ok and np.allclose(A[:3, :3] @ A[:3, :3].T, np.eye(3), atol=1e-6) and np.linalg.det(A[:3, :3]) > 0
+        except (KeyError, TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise InputError(f"{where}: 'world' must be {{\"board_pose\": <pose index>, \"world_from_board\": "
+                             f"3x4 [R | t] with R a rotation, mm}}, found {w!r}")
+        s["world"] = {"board_pose": int(k), "R": A[:3, :3], "t": A[:3, 3]}
     return s
+
+
+def world_transform(sol, session: dict, where: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(M, c)`` taking the solve's gauge frame (camera 0 at the origin) to the session's
+    world frame, ``X_world = M X_gauge + c``, from the board pose that defines the world
+    (session.json ``world``: ``X_world = R X_board + t`` at that pose); None without one."""
+    w = session.get("world")
+    if w is None:
+        return None
+    k = w["board_pose"]
+    if k not in sol.ba.board:
+        raise InputError(f"{where}: world board pose {k} was not detected (or was rejected) in any "
+                         "camera; the world frame cannot be tied to it")
+    Rb, tb = (np.asarray(v, dtype=np.float64) for v in sol.ba.board[k])
+    M = w["R"] @ Rb.T
+    return M, w["t"] - M @ tb.reshape(3)
 
 
 def _images_of(folder, sub: str, cam: str) -> dict[int, str]:
@@ -202,11 +231,17 @@ def calibrate_session(folder, config: Config):
         cross = _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy)
     colour = _colour(folder, session, config, cams)
     rig = {"units": "mm", "cameras": {}}
+    wt = world_transform(sol, session, f"{folder.location}/session.json")
     for c, cam in enumerate(cams):
         M = colour["matrices"].get(cam)
+        R, t = np.asarray(sol.ba.R[c], np.float64), np.asarray(sol.ba.t[c], np.float64).reshape(3)
+        if wt is not None:  # x_cam = R (M^T (X_w - c)) + t
+            R, t = R @ wt[0].T, t - R @ wt[0].T @ wt[1]
         rig["cameras"][cam] = rigio.camera_entry(
-            (W, H), sol.ba.K[c], sol.ba.dist[c], sol.ba.R[c], sol.ba.t[c], M, sol.ba.rms_px[c],
+            (W, H), sol.ba.K[c], sol.ba.dist[c], R, t, M, sol.ba.rms_px[c],
             float(np.sqrt(np.mean(unc_maps[c] ** 2))))
+    rig["world"] = ("board pose %d of the session" % session["world"]["board_pose"]
+                    if wt is not None else f"camera {cams[0]} (no 'world' in session.json)")
     extras = dict(session=session, dets=dets, rejected=rejected, counts=counts, unc_maps=unc_maps,
                   cross=cross, colour=colour, depth=depth)
     return rig, sol, extras

@@ -67,7 +67,10 @@ def parse_rig(rig: dict, where: str = "rig.json") -> dict[str, RigCamera]:
 def project(P: np.ndarray, cam: RigCamera) -> tuple[np.ndarray, np.ndarray]:
     """``(N, 3)`` world points -> ``(N, 2)`` float32 distorted pixels and ``(N,)`` depths.
 
-    Points at or behind the camera plane get NaN pixels (their depth is still returned).
+    Points at or behind the camera plane, and points whose normalised radius is beyond
+    twice the image's half diagonal, get NaN pixels (their depth is still returned): the
+    distortion polynomial is only fitted inside the image, and far outside it can fold
+    points back into the frame (or overflow float32).
     """
     P = np.asarray(P, dtype=np.float32)
     if P.ndim != 2 or P.shape[1] != 3:
@@ -83,8 +86,15 @@ def project(P: np.ndarray, cam: RigCamera) -> tuple[np.ndarray, np.ndarray]:
         iz = np.where(z > 0, np.float32(1.0) / z, np.float32(np.nan))
     x = xc * iz
     y = yc * iz
+    W, H = cam.size
+    r2_max = np.float32((W / cam.K[0, 0]) ** 2 + (H / cam.K[1, 1]) ** 2)  # (2 x half diagonal)^2
+    with np.errstate(over="ignore", invalid="ignore"):
+        r2 = x * x + y * y
+        far = ~(r2 <= r2_max)  # NaN compares False: NaN stays NaN
+    x[far] = np.nan
+    y[far] = np.nan
+    r2[far] = np.nan
     k1, k2, p1, p2, k3 = (np.float32(v) for v in cam.dist)
-    r2 = x * x + y * y
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xy2 = 2 * x * y
     xd = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)

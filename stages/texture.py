@@ -46,7 +46,7 @@ from capture_pipeline.texel_map import TexelMap, get_texel_map, interpolate, sto
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps, point_visibility
 
-VERSION = "5"
+VERSION = "6"  # 6: points far outside the image are NaN (no distortion fold-back)
 
 
 @dataclass(frozen=True)

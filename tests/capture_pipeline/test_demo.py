@@ -36,6 +36,13 @@ def test_demo_runs_every_stage_and_reports(tmp_path):
     assert ended == {"rig/rig01/calibrate", "subject/subj01/ingest",
                      "subject/subj01/import_meshes", "subject/subj01/texture"}
 
+    # the texture from the calibrated rig and the studio-frame meshes covers the head: the
+    # calibration is in the session's world frame (a rig in another frame sees ~4 %)
+    show = subprocess.run([sys.executable, "-m", "capture_pipeline.cli", "show", "subject/subj01/texture",
+                           "-w", str(ws)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    seen = json.loads(show.stdout)["qa"]["metrics"]["observed_fraction"]
+    assert seen["ok"] is True and seen["value"] > 0.6, seen
+
     from tests.capture_pipeline.report.cdp import Browser, find_chromium
 
     exe = find_chromium()

@@ -70,3 +70,25 @@ def test_bad_shapes():
         project(np.zeros((4, 2)), _cam())
     with pytest.raises(ValueError, match=r"vertex_normals: expected vertices \(V, 3\)"):
         vertex_normals(np.zeros((4, 3)), np.zeros((2, 4), int))
+
+
+def test_far_outside_points_are_nan_without_warnings():
+    """A point whose normalised radius is far beyond the image (here x/z = 1e9, and one
+    almost on the camera plane) gets NaN pixels, not a float32 overflow or a distortion
+    polynomial folded back into the frame; a point inside the image is unaffected."""
+    import warnings
+
+    from capture_pipeline.projection import RigCamera, project
+
+    K = np.array([[1000.0, 0, 256], [0, 1000.0, 188], [0, 0, 1]])
+    # k3 < 0: the polynomial turns back towards the centre a little outside the image
+    cam = RigCamera("c", K, np.array([0.1, 0.0, 0, 0, -0.5]), np.eye(3), np.zeros(3), (512, 375),
+                    np.eye(3, 4))
+    P = np.array([[0, 0, 1000], [1e6, 0, 1e-3], [3000, 0, 1000], [100, 0, 1000]], np.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        px, z = project(P, cam)
+    assert np.isnan(px[1]).all() and np.isnan(px[2]).all()
+    assert np.allclose(px[0], [256, 188])
+    r2 = 0.01
+    assert np.isclose(px[3, 0], 256 + 1000 * 0.1 * (1 + 0.1 * r2 - 0.5 * r2 ** 3), rtol=1e-5)
