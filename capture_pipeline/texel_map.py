@@ -168,9 +168,15 @@ def get_texel_map(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int, gutter
     this layout reads it instead of rebuilding it (a miss, e.g. after GC, rebuilds)."""
     key = layout_digest(uvs, face_uvs, resolution, gutter)
     with _MEMO_LOCK:
-        if key in _MEMO:
+        tm = _MEMO.get(key)
+        if tm is not None:
             _MEMO.move_to_end(key)
-            return _MEMO[key]
+    if tm is not None:
+        # memoised from another store (or none): this store must hold it too, or the
+        # artifacts that reference it would differ with the process's history
+        if store is not None and store.lookup_action(key) is None:
+            _to_store(store, key, tm)
+        return tm
     tm = _from_store(store, key) if store is not None else None
     if tm is None:
         tm = build_texel_map(uvs, face_uvs, resolution, gutter)

@@ -103,3 +103,19 @@ def test_bad_shapes(uvs, fu, msg):
     """Malformed layouts raise a ValueError naming the argument."""
     with pytest.raises(ValueError, match=msg):
         build_texel_map(uvs, fu, 16)
+
+
+def test_memoised_map_is_still_written_to_a_new_store(tmp_path):
+    """A map already built in this process (memo) for one store is written to a second
+    store on first use there: what a texture artifact references must not depend on which
+    stages the process ran before (found by a fresh-clone CI run)."""
+    from capture_pipeline.store import Store
+    from capture_pipeline.texel_map import get_texel_map, layout_digest, stored_digest
+
+    uvs = np.array([[0.1, 0.1], [0.9, 0.1], [0.1, 0.9]], np.float32)
+    fuv = np.array([[0, 1, 2]])
+    a, b = Store(str(tmp_path / "a")), Store(str(tmp_path / "b"))
+    tm = get_texel_map(uvs, fuv, 64, 2, store=a)
+    assert get_texel_map(uvs, fuv, 64, 2, store=b) is tm  # the memo answered
+    key = layout_digest(uvs, fuv, 64, 2)
+    assert stored_digest(b, key) == stored_digest(a, key) is not None
