@@ -350,11 +350,8 @@ def build_result(rig: dict, sol: RigSolution, ex: dict, config: Config) -> Resul
     r.attrs = {"cameras": cams, "resolution": [W, H], "units": "mm", "board": spec.to_json(),
                "n_poses": len(sol.ba.board), "distortion_model": config.distortion_model}
     r.json("rig.json", rig)
-    for name, data in rigio.write_colmap_text(rig).items():
-        r.file(f"colmap/{name}", data, "text/plain")
-    for cam in cams:
-        r.file(f"opencv/{cam}.yml", rigio.write_opencv_yaml(rig["cameras"][cam]), "application/x-yaml")
-    r.file("metashape/cameras.xml", rigio.write_metashape_xml(rig), "application/xml")
+    for name, (data, media) in rigio.rig_exports(rig).items():
+        r.file(name, data, media)
 
     inl = sol.ba.inlier
     used = {cam: len(ex["dets"][c]) - sum(1 for cc, _, _ in sol.rejected if cc == c) for c, cam in enumerate(cams)}

@@ -151,11 +151,8 @@ def run(inputs, config: Config) -> Result:
     r.attrs = {"cameras": cams, "resolution": list(next(iter(sizes))) if len(sizes) == 1 else None,
                "units": "mm", "source": {"format": fmt, "files": src}}
     r.json("rig.json", rig)
-    for name, data in rigio.write_colmap_text(rig).items():
-        r.file(f"colmap/{name}", data, "text/plain")
-    for cam in cams:
-        r.file(f"opencv/{cam}.yml", rigio.write_opencv_yaml(rig["cameras"][cam]), "application/x-yaml")
-    r.file("metashape/cameras.xml", rigio.write_metashape_xml(rig), "application/xml")
+    for name, (data, media) in rigio.rig_exports(rig).items():
+        r.file(name, data, media)
 
     centres = np.array([-np.asarray(c["R"]).T @ np.asarray(c["t"]) for c in rig["cameras"].values()])
     r.metric("cameras", len(cams), label=f"cameras imported from {fmt} ({src})", headline=True)

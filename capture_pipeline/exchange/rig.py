@@ -379,3 +379,15 @@ def read_metashape_xml(data: bytes, where: str = "cameras.xml", units_mm: float 
     if not rig["cameras"]:
         raise InputError(f"{where}: no aligned cameras (none has a <transform>)")
     return validate_rig(rig, where)
+
+
+def rig_exports(rig: dict) -> dict[str, tuple[bytes, str]]:
+    """Every export of a rig as ``{member name: (bytes, media type)}``: ``rig.json`` is
+    stored by the caller; these are ``colmap/{cameras,images,points3D}.txt``,
+    ``opencv/<cam>.yml`` and ``metashape/cameras.xml`` (what ``calibrate`` and
+    ``import_rig`` both write, so any tool can read either's rig)."""
+    out = {f"colmap/{name}": (data, "text/plain") for name, data in write_colmap_text(rig).items()}
+    for cam, entry in rig["cameras"].items():
+        out[f"opencv/{cam}.yml"] = (write_opencv_yaml(entry), "application/x-yaml")
+    out["metashape/cameras.xml"] = (write_metashape_xml(rig), "application/xml")
+    return out
