@@ -293,10 +293,11 @@ class Store:
     def delete_blob(self, digest: str) -> None:
         self.backend.delete(_okey(digest))
 
-    def live_set(self) -> set[str]:
-        """Digests reachable from refs and action entries (manifests, members, inputs)."""
+    def _mark(self, roots) -> set[str]:
+        """Digests reachable from artifact ids ``roots``: the manifests, their members, and
+        what produced them (provenance inputs and chunk artifacts, so reruns stay cache hits)."""
         live: set[str] = set()
-        stack = list(self.refs().values()) + [aid for _k, aid in self.actions()]
+        stack = list(roots)
         while stack:
             aid = stack.pop()
             if aid in live:
@@ -308,6 +309,8 @@ class Store:
                 continue
             for e in m["members"].values():
                 live.add(e["digest"])
+            stack.extend(m.get("provenance", {}).get("inputs", {}).values())
+            stack.extend(m.get("provenance", {}).get("chunks", []))
         return live
 
     def gc(self, dry_run: bool = True) -> dict:
@@ -316,23 +319,7 @@ class Store:
         Action entries whose artifact is not reachable from a ref are dropped too, so
         that ``gc`` really frees what no name points at.
         """
-        refs = set(self.refs().values())
-        live: set[str] = set()
-        stack = list(refs)
-        while stack:
-            aid = stack.pop()
-            if aid in live:
-                continue
-            live.add(aid)
-            try:
-                m = self.get_manifest(aid)
-            except StoreError:
-                continue
-            for e in m["members"].values():
-                live.add(e["digest"])
-            # keep what produced it (chunk artifacts, inputs) so reruns stay cache hits
-            stack.extend(m.get("provenance", {}).get("inputs", {}).values())
-            stack.extend(m.get("provenance", {}).get("chunks", []))
+        live = self._mark(self.refs().values())
         dead_objects, freed = [], 0
         for k in self.backend.list("objects"):
             d = k.split("/", 1)[1].replace("/", "")
