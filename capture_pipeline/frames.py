@@ -87,6 +87,21 @@ class FrameReader:
     def read(self, cam: str, frame: int) -> np.ndarray:
         return to_linear(self.read_raw(cam, frame), self.transfer, self.bit_depth)
 
+    def decode_table(self, dtype) -> np.ndarray:
+        """The table ``lut[code]`` -> float32 linear that :meth:`read` applies to
+        :meth:`read_raw`'s uint8 (256 entries) or uint16 (65536) images."""
+        return decode_table(np.dtype(dtype), self.transfer)
+
+
+def decode_table(dtype: np.dtype, transfer: str) -> np.ndarray:
+    """Decoding table of uint8/uint16 codes under ``transfer`` ("srgb" or "linear")."""
+    bits = {np.dtype(np.uint8): 8, np.dtype(np.uint16): 16}.get(np.dtype(dtype))
+    if bits is None:
+        raise ValueError(f"decode_table: only uint8/uint16 images have one, got {dtype}")
+    if transfer == "srgb":
+        return srgb_decode_lut(bits).astype(np.float32)
+    return (np.arange(2 ** bits, dtype=np.float64) / (2 ** bits - 1)).astype(np.float32)
+
 
 def _video_frame(view, digest: str, ext: str, frame: int) -> np.ndarray:
     frames = _decode_video(view.store if hasattr(view, "store") else None, digest, view)

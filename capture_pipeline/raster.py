@@ -148,10 +148,10 @@ def depth_buffer(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, width: int, h
     ``xy (V, 2)`` pixel positions of the vertices, ``z (V,)`` their camera depths (mm,
     > 0 in front of the camera).  Triangles with any vertex behind the camera (z <= 0 or
     NaN pixel) are dropped.  Returns ``(H, W) float32`` depth with ``inf`` where the
-    mesh does not cover the pixel centre.
+    mesh does not cover the pixel centre.  Compiled (numba): one pass over the triangles
+    in order, each testing the pixel centres of its bounding box with the edge functions
+    of :func:`_edge_coefficients` and keeping the smaller perspective-correct depth.
     """
-    import torch
-
     xy = np.asarray(xy, dtype=np.float64)
     z = np.asarray(z, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
@@ -159,16 +159,12 @@ def depth_buffer(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, width: int, h
     if z.shape != (len(xy),):
         raise ValueError(f"depth_buffer: z must have shape ({len(xy)},), got {z.shape}")
     good = (z[faces] > 0).all(axis=1) & np.isfinite(xy[faces]).all(axis=(1, 2))
-    faces = faces[good]
-    tri_xy = xy[faces]
-    coef = _edge_coefficients(tri_xy)
-    inv_z = 1.0 / z[faces]  # (F, 3)
-    buf = torch.full((height * width,), float("inf"), dtype=torch.float32)
-    for tid, px, py in _candidates(coef, tri_xy, width, height):
-        l0, l1, l2, inside = _barycentric(coef, tid, px, py)
-        t = tid[inside]
-        iz = l0[inside] * inv_z[t, 0] + l1[inside] * inv_z[t, 1] + l2[inside] * inv_z[t, 2]
-        flat = torch.from_numpy((py * width + px)[inside])
-        buf.scatter_reduce_(0, flat, torch.from_numpy((1.0 / iz).astype(np.float32)),
-                            reduce="amin", include_self=True)
-    return buf.numpy().reshape(height, width)
+    faces = np.ascontiguousarray(faces[good])
+    tri_xy = np.ascontiguousarray(xy[faces])
+    coef = np.ascontiguousarray(_edge_coefficients(tri_xy))
+    inv_z = np.ascontiguousarray(1.0 / z[faces])
+    buf = np.full((int(height), int(width)), np.inf, dtype=np.float32)
+    from .zbuffer import zbuffer  # numba: imported only when a depth buffer is drawn
+
+    zbuffer(tri_xy, coef, inv_z, buf, _EDGE_EPS)
+    return buf

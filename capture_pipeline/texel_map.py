@@ -74,6 +74,37 @@ class TexelMap:
         return buf.getvalue()
 
     @staticmethod
+    def open(path: str) -> "TexelMap":
+        """Memory-map a serialised map (:meth:`to_bytes`'s uncompressed ``.npz``) read-only:
+        no copy, and arrays a caller never touches (``tri``/``bary`` of a full-resolution
+        map that only needs ``texel``/``src``) are never read from disk."""
+        import struct
+        import zipfile
+
+        arrays = {}
+        with zipfile.ZipFile(path) as zf, open(path, "rb") as fh:
+            for info in zf.infolist():
+                if info.compress_type != zipfile.ZIP_STORED:
+                    raise ValueError(f"{path}: member {info.filename} is compressed")
+                fh.seek(info.header_offset)
+                local = fh.read(30)
+                name_len, extra_len = struct.unpack("<HH", local[26:30])
+                fh.seek(info.header_offset + 30 + name_len + extra_len)
+                version = np.lib.format.read_magic(fh)
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, fortran, dtype = read_header(fh)
+                if dtype.hasobject or fortran:
+                    raise ValueError(f"{path}: member {info.filename} is not a plain array")
+                key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                count = int(np.prod(shape)) if shape else 1
+                arrays[key] = (np.memmap(path, dtype=dtype, mode="r", offset=fh.tell(), shape=shape)
+                               if count else np.zeros(shape, dtype))
+        a = arrays
+        return TexelMap(int(a["resolution"][()]), int(a["gutter"][()]), a["texel"], a["tri"],
+                        a["bary"], a["inside"], a["src"], str(np.asarray(a["digest"])[()]))
+
+    @staticmethod
     def from_bytes(data: bytes) -> "TexelMap":
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             return TexelMap(int(z["resolution"]), int(z["gutter"]), z["texel"], z["tri"],
@@ -194,7 +225,10 @@ def _from_store(store, key: str) -> "TexelMap | None":
     if aid is None:
         return None
     try:
-        tm = TexelMap.from_bytes(store.view(aid).bytes("texel_map.npz"))
+        view = store.view(aid)
+        e = view.entry("texel_map.npz")
+        path = store.blob_path(e["digest"]) if hasattr(store, "blob_path") else None
+        tm = TexelMap.open(path) if path else TexelMap.from_bytes(view.bytes("texel_map.npz"))
     except Exception:  # a damaged entry is a miss: rebuild and overwrite
         return None
     return tm if tm.digest == key else None

@@ -35,18 +35,17 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from capture_pipeline.blend import (colour_correct, fill_nearest, lowpass_pyramid, sample,
-                                    smoothstep, to_level, top_k, view_weight)
+from capture_pipeline.blend import fill_nearest, lowpass_pyramid
 from capture_pipeline import progress
 from capture_pipeline.errors import ConfigError, InputError
-from capture_pipeline.projection import RigCamera, parse_rig, project, vertex_normals
+from capture_pipeline.projection import RigCamera, parse_rig, vertex_normals
 from capture_pipeline.registry import register
 from capture_pipeline.stage import Chunked, Input, Raw, Result, Stage, field_doc
-from capture_pipeline.texel_map import TexelMap, get_texel_map, interpolate, stored_digest
+from capture_pipeline.texel_map import TexelMap, get_texel_map, stored_digest
 from capture_pipeline.thresholds import CHUNK_FRAMES
-from capture_pipeline.visibility import camera_maps, point_visibility
+from capture_pipeline.visibility import camera_maps
 
-VERSION = "6"  # 6: points far outside the image are NaN (no distortion fold-back)
+VERSION = "7"  # 7: compiled kernels (numba): exact sub-pixel cubic taps, positions averaged over the corners a view sees
 
 
 @dataclass(frozen=True)
@@ -76,6 +75,9 @@ class Config:
                                      "4 keeps the texel std of a static head within 1.05x "
                                      "of a plain average of all views (2: 1.32x)")
     detail_power: float = field_doc(1.0, "the high-band views are blended with weight^this")
+    detail_min_ratio: float = field_doc(
+        0.0, "high-band views whose weight at a texel is below this fraction of the best "
+             "view's are skipped there (each costs a 16-tap sample at full resolution)")
     cubic: bool = field_doc(True, "sample the full-resolution images (high band) bicubically "
                                   "(OpenCV a = -0.75) instead of bilinearly: bilinear "
                                   "interpolation is a low-pass that cost 4.8 dB on the bench")
@@ -109,10 +111,9 @@ class Config:
 
 @dataclass
 class FrameTexture:
-    """One frame's texture, compact over the full-resolution texel map's texels."""
+    """One frame's texture: dense full-resolution planes and geometry-grid statistics."""
 
-    rgb: np.ndarray          # (N, 3) float32 common linear RGB
-    coverage: np.ndarray     # (N,) float32 in [0, 1]
+    planes: np.ndarray       # (4, R, R) float32: common linear R, G, B and coverage
     geo: TexelMap            # the geometry-grid map the stats live on
     view_count: np.ndarray   # (Ng,) uint8
     weight_sum: np.ndarray   # (Ng,) float32
@@ -134,223 +135,198 @@ def texel_maps(uvs, face_uvs, cfg: Config, store=None) -> tuple[TexelMap, TexelM
     return tm, get_texel_map(uvs, face_uvs, G, g_gut, store=store)
 
 
-def _coarse_coords(tm: TexelMap, G: int, which: np.ndarray) -> np.ndarray:
-    """Positions ``(n, 2)`` (x, y) on the G-grid of full-resolution texels ``which``."""
-    rows, cols = np.divmod(tm.texel[which], tm.resolution)
-    s = np.float32(G / tm.resolution)
-    return np.stack([(cols + 0.5) * s - 0.5, (rows + 0.5) * s - 0.5], axis=1).astype(np.float32)
-
-
-class _Upsampling:
-    """How full-resolution inside texels relate to the geometry grid (per layout pair,
-    memoised): ``ins`` their compact indices, ``gidx`` the nearest geometry texel of each,
-    ``cg`` their (x, y) positions on the geometry grid (None when the grids coincide) and
-    ``order``/``start``/``count``: inside texels grouped by ``gidx`` (for per-camera
-    selection in time proportional to the texels selected)."""
+class _Layout:
+    """Per texel-map pair (memoised): the full grid's inside texels (a dense ``(R, R)``
+    uint8 mask), its gutter texels with the flat index of the inside texel they copy."""
 
     def __init__(self, tm: TexelMap, gm: TexelMap):
-        R, G = tm.resolution, gm.resolution
-        self.ins = np.flatnonzero(tm.inside).astype(np.int32)  # int32: 8K has 4e7 texels
-        if G == R:
-            self.gidx = self.ins
-            self.cg = None
-        else:
-            self.cg = _coarse_coords(tm, G, self.ins)
-            lut = np.full(G * G, -1, dtype=np.int64)
-            lut[gm.texel] = np.arange(gm.n)
-            nr = np.clip(np.rint(self.cg[:, 1]).astype(np.int64), 0, G - 1)
-            nc = np.clip(np.rint(self.cg[:, 0]).astype(np.int64), 0, G - 1)
-            self.gidx = np.maximum(lut[nr * G + nc], 0).astype(np.int32)  # -1 cannot happen (gutter rule)
-            del lut, nr, nc
-        self.order = np.argsort(self.gidx, kind="stable").astype(np.int32)
-        self.count = np.bincount(self.gidx, minlength=gm.n)
-        self.start = np.concatenate([[0], np.cumsum(self.count)[:-1]])
-
-    def texels_of(self, g: np.ndarray) -> np.ndarray:
-        """Positions (into ``ins``) of the full-resolution texels of geometry texels ``g``."""
-        c = self.count[g]
-        tot = int(c.sum())
-        ramp = np.arange(tot, dtype=np.int64) - np.repeat(np.cumsum(c) - c, c)
-        return self.order[np.repeat(self.start[g], c) + ramp]
+        inside = np.asarray(tm.inside)
+        texel = np.asarray(tm.texel)
+        R = tm.resolution
+        self.inside = np.zeros(R * R, dtype=np.uint8)
+        self.inside[texel] = inside
+        self.inside = self.inside.reshape(R, R)
+        gut = np.flatnonzero(~inside)
+        self.gut_texel = np.ascontiguousarray(texel[gut], dtype=np.int32)
+        self.gut_src = np.ascontiguousarray(texel[np.asarray(tm.src)[gut]], dtype=np.int32)
 
 
-_UP: dict = {}
+_LAYOUT: dict = {}
 
 
-def _upsampling(tm: TexelMap, gm: TexelMap) -> _Upsampling:
+def _layout(tm: TexelMap, gm: TexelMap) -> _Layout:
     key = (tm.digest, gm.digest)
-    if key not in _UP:
-        _UP.clear()
-        _UP[key] = _Upsampling(tm, gm)
-    return _UP[key]
+    if key not in _LAYOUT:
+        _LAYOUT.clear()
+        _LAYOUT[key] = _Layout(tm, gm)
+    return _LAYOUT[key]
 
 
-def _top_views(W: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(k, N)`` indices and weights of the ``k`` largest of ``W (V, N)``, best first,
-    ties to the lower view (:func:`capture_pipeline.blend.top_k` on the transpose)."""
-    i, w = top_k(np.ascontiguousarray(W.T), k)
-    return np.ascontiguousarray(i.T), np.ascontiguousarray(w.T)
+class _Views:
+    """The frame's camera images, read and low-passed on ``workers`` threads from the
+    start of the frame (decoding overlaps the visibility pass): ``stack (V, H, W, 3)``
+    holds every image as read (uint8/uint16 codes or float32 linear; one allocation,
+    filled in place) and ``lows[v]`` its linear Gaussian level ``level`` (None at level 0)."""
+
+    def __init__(self, cams: list[RigCamera], read, decode_table, level: int, workers: int = 2):
+        from concurrent.futures import ThreadPoolExecutor
+        import threading
+
+        self.cams, self.read, self.level = cams, read, level
+        self.decode_table = decode_table
+        self.lut = np.zeros(0, np.float32)  # set with the first image's dtype
+        self.stack = None
+        self.lows: list = [None] * len(cams)
+        self.present = [False] * len(cams)
+        self._lock = threading.Lock()
+        self._pool = ThreadPoolExecutor(max_workers=workers)
+        self.futures = [self._pool.submit(self._load, v) for v in range(len(cams))]
+
+    def linear(self, img: np.ndarray) -> np.ndarray:
+        if img.dtype == np.float32:
+            return img
+        if img.dtype == np.uint8:
+            return cv2.LUT(img, self.lut)
+        return self.lut[img]
+
+    def _load(self, v: int) -> None:
+        cam = self.cams[v]
+        img = self.read(cam.id)
+        if img is None:
+            return
+        img = np.asarray(img)
+        if img.ndim == 2:
+            img = np.repeat(img[:, :, None], 3, axis=2)
+        img = img[:, :, :3]
+        if img.dtype not in (np.uint8, np.uint16):
+            img = img.astype(np.float32, copy=False)
+        with self._lock:
+            if self.stack is None:
+                if img.dtype != np.float32:
+                    if self.decode_table is None:
+                        raise InputError(f"camera {cam.id}: {img.dtype} frame but no decoding "
+                                         "table for the capture's transfer function")
+                    self.lut = np.ascontiguousarray(self.decode_table(img.dtype), dtype=np.float32)
+                self.stack = np.empty((len(self.cams),) + img.shape, dtype=img.dtype)
+            if img.shape != self.stack.shape[1:] or img.dtype != self.stack.dtype:
+                raise InputError(f"camera {cam.id}: frame is {img.shape[1]}x{img.shape[0]} "
+                                 f"{img.dtype}, the other cameras' {self.stack.shape[2]}x"
+                                 f"{self.stack.shape[1]} {self.stack.dtype}")
+        self.stack[v] = img
+        if self.level > 0:
+            self.lows[v] = lowpass_pyramid(np.ascontiguousarray(self.linear(img)), self.level)
+        self.present[v] = True
+
+    def wait(self, v: int) -> None:
+        self.futures[v].result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
                   face_uvs: np.ndarray, cams: list[RigCamera], read, cfg: Config,
-                  store=None) -> FrameTexture:
+                  store=None, decode_table=None) -> FrameTexture:
     """Texture one frame.
 
     ``vertices (V, 3)`` mm, ``faces (F, 3)``, packed ``uvs (T, 2)``, ``face_uvs (F, 3)``;
-    ``cams`` the cameras to use; ``read(cam_id)`` -> ``(H, W, 3)`` float32 linear camera
-    RGB, or None when that camera's frame is missing.  Images are read one camera ahead
-    on a second thread (decoding overlaps sampling; at most two images in memory).
+    ``cams`` the cameras to use; ``read(cam_id)`` -> the camera's frame, ``(H, W, 3)``
+    float32 linear RGB or the file's uint8/uint16 codes (then ``decode_table(dtype)``
+    gives the table decoding them to linear), or None when that camera's frame is missing.  Every image is read on two
+    threads while the visibility pass runs, and kept (as read) until the frame is done.
     """
-    from concurrent.futures import ThreadPoolExecutor
+    from capture_pipeline.sampling import compose, copy_gutter, low_band
+    from capture_pipeline.texel_views import interpolate as fast_interpolate, top_views, view_pass
 
     timings = {"visibility": 0.0, "decode": 0.0, "sampling": 0.0, "blending": 0.0}
     t0 = time.perf_counter()
     tm, gm = texel_maps(uvs, face_uvs, cfg, store)
-    up = _upsampling(tm, gm)
+    lay = _layout(tm, gm)
     timings["texel_map"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    G = gm.resolution
-    verts = np.asarray(vertices, dtype=np.float32)
-    faces = np.asarray(faces, dtype=np.int64)
-    P = interpolate(gm, verts, faces)
-    Nrm = interpolate(gm, vertex_normals(verts, faces), faces)
-    Nrm /= np.maximum(np.linalg.norm(Nrm, axis=1, keepdims=True), 1e-12)
-    Ng, V = gm.n, len(cams)
-    centroid = verts.mean(axis=0)
-    # footprint reference: the median camera's focal / distance, so weights are O(1)
-    ref = float(np.median([c.focal / np.linalg.norm(c.center - centroid) for c in cams]))
-    cos_limit = math.cos(math.radians(cfg.grazing_limit_deg))
-    W = np.zeros((V, Ng), dtype=np.float32)
-    PX = np.zeros((V, Ng, 2), dtype=np.float32)
-    trust = np.zeros(Ng, dtype=np.float32)
-    Pc = [np.ascontiguousarray(P[:, i]) for i in range(3)]
-    Nc = [np.ascontiguousarray(Nrm[:, i]) for i in range(3)]
-    PX.fill(-1e6)
-    for v, cam in enumerate(cams):
-        # texels facing the camera within the grazing limit first (exact: the weight is 0
-        # elsewhere), then projection and the depth test for those only
-        C = cam.center.astype(np.float32)
-        dx, dy, dz = C[0] - Pc[0], C[1] - Pc[1], C[2] - Pc[2]
-        cos = (Nc[0] * dx + Nc[1] * dy + Nc[2] * dz) / np.sqrt(dx * dx + dy * dy + dz * dz)
-        del dx, dy, dz
-        idx = np.flatnonzero(cos > cos_limit)
-        if idx.size == 0:
-            continue
-        cos = cos[idx]
-        maps = camera_maps(verts, faces, cam, cfg.depth_scale, cfg.discontinuity_rel)
-        px, z = project(P[idx], cam)
-        vis, ed = point_visibility(maps, px, z, cfg.depth_eps_rel)
-        w = view_weight(cos, z, cam.focal, ed, vis, cos_power=cfg.cos_power,
-                        footprint_power=cfg.footprint_power, ref_scale=ref,
-                        fade_px=cfg.fade_px, cos_limit=cos_limit)
-        W[v, idx] = w
-        trust[idx] += np.where(w > 0, np.clip(cos, 0, 1) * smoothstep(ed / cfg.fade_px), 0)
-        np.nan_to_num(px, copy=False, nan=-1e6)
-        PX[v, idx] = px
-    timings["visibility"] += time.perf_counter() - t0
-
-    t0 = time.perf_counter()
     L = cfg.band_level
-    K = min(cfg.detail_views, V) if L > 0 else 1
-    topi, topw = _top_views(W, K)
-    view_count = (W > 0).sum(axis=0).astype(np.uint8)
-    weight_sum = W.sum(axis=0)
-    dominant = np.where(topw[0] > 0, topi[0], -1).astype(np.int16)
-    n_in = up.ins.size
-    Lnum = np.zeros((Ng, 3), dtype=np.float32)
-    Lden = np.zeros(Ng, dtype=np.float32)
-    Hnum = np.zeros((n_in, 3), dtype=np.float32) if L > 0 else None
-    Hden = np.zeros(n_in, dtype=np.float32) if L > 0 else None
-    topi = np.where(topw > 0, topi, -1)
-    timings["blending"] += time.perf_counter() - t0
-
-    todo = [v for v in range(V) if (W[v] > 0).any()]
-    pool = ThreadPoolExecutor(max_workers=1)
-    fut = pool.submit(read, cams[todo[0]].id) if todo else None
+    views = _Views(cams, read, decode_table, L)
     try:
-        for j, v in enumerate(todo):
-            cam = cams[v]
+        t0 = time.perf_counter()
+        G = gm.resolution
+        verts = np.asarray(vertices, dtype=np.float32)
+        faces = np.asarray(faces, dtype=np.int64)
+        P = fast_interpolate(gm.tri, gm.bary, faces, verts)
+        Nrm = fast_interpolate(gm.tri, gm.bary, faces, vertex_normals(verts, faces), normalise=True)
+        V, GG = len(cams), G * G
+        centroid = verts.mean(axis=0)
+        # footprint reference: the median camera's focal / distance, so weights are O(1)
+        ref = float(np.median([c.focal / np.linalg.norm(c.center - centroid) for c in cams]))
+        cos_limit = math.cos(math.radians(cfg.grazing_limit_deg))
+        # dense geometry-grid maps per view: weight (0 = unseen) and full-resolution pixel
+        wd = np.zeros((V, GG), dtype=np.float32)
+        pxd = np.zeros((V, GG, 2), dtype=np.float32)
+        trust = np.zeros(GG, dtype=np.float32)
+        gtexel = np.ascontiguousarray(gm.texel, dtype=np.int32)
+        for v, cam in enumerate(cams):
+            maps = camera_maps(verts, faces, cam, cfg.depth_scale, cfg.discontinuity_rel)
+            view_pass(P, Nrm, gtexel, cam, maps, eps_rel=cfg.depth_eps_rel, cos_limit=cos_limit,
+                      cos_power=cfg.cos_power, footprint_power=cfg.footprint_power,
+                      ref_scale=ref, fade_px=cfg.fade_px, w_out=wd[v], px_out=pxd[v], trust=trust)
+        timings["visibility"] += time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        K = min(cfg.detail_views, V) if L > 0 else 0
+        topi, _, count_d, wsum_d = top_views(wd, max(K, 1))
+        dominant = topi[0][gtexel]
+        view_count, weight_sum = count_d[gtexel], wsum_d[gtexel]
+        topi = topi[:K]
+        lnum = np.zeros((GG, 3), dtype=np.float32)
+        lden = np.zeros(GG, dtype=np.float32)
+        timings["blending"] += time.perf_counter() - t0
+
+        # low band: every view's level-L image at the geometry texels it sees
+        for v, cam in enumerate(cams):
             t0 = time.perf_counter()
-            img = fut.result()
-            fut = pool.submit(read, cams[todo[j + 1]].id) if j + 1 < len(todo) else None
+            views.wait(v)
             timings["decode"] += time.perf_counter() - t0
-            if img is None:
-                raise InputError(f"camera {cam.id}: frame missing although weights were computed")
             t0 = time.perf_counter()
-            img = np.ascontiguousarray(img, dtype=np.float32)
-            low_img = lowpass_pyramid(img, L) if L > 0 else img
-            wv = W[v]
-            sel_g = np.flatnonzero(wv > 0)
-            # L = 0: a plain average of the full images, sampled like the high band
-            c = colour_correct(sample(low_img, to_level(PX[v, sel_g], L), cubic=cfg.cubic and L == 0),
-                               cam.colour)
-            Lnum[sel_g] += wv[sel_g, None] * c
-            Lden[sel_g] += wv[sel_g]
-            if L > 0:
-                sel_f = up.texels_of(np.flatnonzero((topi == v).any(axis=0)))
-                if sel_f.size:
-                    if up.cg is None:
-                        g = up.gidx[sel_f]
-                        pxf, wf = PX[v, g], wv[g]
-                    else:  # positions and weights bilinear from the geometry grid
-                        dense = gm.scatter(np.concatenate([PX[v], wv[:, None]], axis=1),
-                                           dtype=np.float32)
-                        u = sample(dense, up.cg[sel_f])
-                        del dense
-                        pxf, wf = u[:, :2], u[:, 2]
-                    hi = sample(img, pxf, cubic=cfg.cubic)
-                    hi -= sample(low_img, to_level(pxf, L))
-                    hi = colour_correct(hi, cam.colour, offset=False)
-                    if cfg.detail_power != 1.0:
-                        wf = np.power(np.maximum(wf, 0), cfg.detail_power)
-                    else:
-                        wf = np.maximum(wf, 0)
-                    Hnum[sel_f] += wf[:, None] * hi
-                    Hden[sel_f] += wf
-            del img, low_img
+            if not views.present[v]:
+                if (wd[v] > 0).any():
+                    raise InputError(f"camera {cam.id}: frame missing although weights were computed")
+                continue
+            # L = 0: a plain average of the full images as read (decoded per tap)
+            img = views.lows[v] if L > 0 else views.stack[v]
+            low_band(wd[v], pxd[v], img, views.lut if L == 0 else np.zeros(0, np.float32),
+                     cam.colour, L, cfg.cubic and L == 0, lnum, lden)
             timings["sampling"] += time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        seen = lden > 0
+        low_d = lnum / np.where(seen, lden, np.float32(1))[:, None]  # lnum is 0 where unseen
+        cover_d = np.clip(trust / cfg.trusted_weight, 0, 1).astype(np.float32)
+        # unobserved texels filled from the nearest observed one
+        low_d = fill_nearest(low_d.reshape(G, G, 3), seen.reshape(G, G))
+        cover_g = cover_d[gtexel]
+        timings["blending"] += time.perf_counter() - t0
+
+        # full resolution: low band upsampled + high band of the K best views, one pass
+        t0 = time.perf_counter()
+        R = tm.resolution
+        planes = np.zeros((4, R, R), dtype=np.float32)
+        stack = views.stack if views.stack is not None else np.zeros((V, 1, 1, 3), np.float32)
+        lows = (np.stack([lw if lw is not None else np.zeros_like(next(x for x in views.lows if x is not None))
+                          for lw in views.lows]) if L > 0 and any(x is not None for x in views.lows)
+                else np.zeros((V, 1, 1, 3), np.float32))
+        colour = np.stack([c.colour for c in cams]).astype(np.float32)
+        compose(lay.inside, low_d, cover_d.reshape(G, G), topi, pxd.reshape(V, G, G, 2),
+                wd.reshape(V, G, G), stack, views.lut, lows, colour, L, cfg.cubic,
+                cfg.detail_power, planes, cfg.detail_min_ratio)
+        copy_gutter(lay.gut_texel, lay.gut_src, R, planes)
+        timings["sampling"] += time.perf_counter() - t0
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-    t0 = time.perf_counter()
-    seen = Lden > 0
-    low = np.zeros((Ng, 3), dtype=np.float32)
-    low[seen] = Lnum[seen] / Lden[seen, None]
-    cover_g = np.clip(trust / cfg.trusted_weight, 0, 1).astype(np.float32)
-    # dense geometry-grid images, unobserved texels filled from the nearest observed one
-    known = np.zeros(G * G, dtype=bool)
-    known[gm.texel[seen]] = True
-    low_d = fill_nearest(gm.scatter(low, dtype=np.float32), known.reshape(G, G))
-    if up.cg is None:
-        rgb = low_d.reshape(-1, 3)[tm.texel[up.ins]]
-        cov = cover_g[up.gidx]
-    else:
-        rgb = sample(low_d, up.cg)
-        cov = sample(gm.scatter(cover_g[:, None], dtype=np.float32), up.cg).reshape(-1)
-    if L > 0:
-        np.maximum(Hden, 1e-30, out=Hden)
-        Hnum /= Hden[:, None]   # 0 where no detail view (Hnum is 0 there too)
-        rgb += Hnum
-        del Hnum, Hden
-    out_rgb = np.zeros((tm.n, 3), dtype=np.float32)
-    out_cov = np.zeros(tm.n, dtype=np.float32)
-    out_rgb[up.ins] = rgb
-    out_cov[up.ins] = cov
-    del rgb, cov
-    out_rgb = out_rgb[tm.src]
-    out_cov = out_cov[tm.src]
-    timings["blending"] += time.perf_counter() - t0
-    return FrameTexture(out_rgb, out_cov, gm, view_count, weight_sum, dominant, cover_g, timings)
+        views.close()
+    return FrameTexture(planes, gm, view_count, weight_sum, dominant, cover_g, timings)
 
 
-def dense_rgba(tm: TexelMap, ft: FrameTexture, dtype=np.float16) -> np.ndarray:
-    """``(R, R, 4)`` image (row 0 = top) of a frame texture; 0 outside islands + gutter."""
-    R = tm.resolution
-    out = np.zeros((R * R, 4), dtype=dtype)
-    out[tm.texel, :3] = ft.rgb
-    out[tm.texel, 3] = ft.coverage
-    return out.reshape(R, R, 4)
+def dense_rgba(ft: FrameTexture) -> np.ndarray:
+    """``(R, R, 4)`` float32 image (row 0 = top) of a frame texture; 0 outside islands +
+    gutter."""
+    return np.moveaxis(ft.planes, 0, 2)
 
 
 # ---------------------------------------------------------------- encoding
@@ -359,42 +335,40 @@ def dense_rgba(tm: TexelMap, ft: FrameTexture, dtype=np.float16) -> np.ndarray:
 UNSEEN_RGB = (1.0, 0.0, 1.0)
 
 
-def downsample(img: np.ndarray, size: int) -> np.ndarray:
-    """Area-average a square ``(R, R, C)`` image (any float dtype) to ``(size, size, C)``
-    float32, a strip of rows at a time (bounded memory at 8K)."""
-    R = img.shape[0]
-    if R == size:
-        return img.astype(np.float32)
-    out = np.zeros((size, size, img.shape[2]), dtype=np.float32)
-    rows_per = max(1, (R // size)) * max(1, 256 * size // R)
-    for r0 in range(0, R, rows_per):
-        strip = img[r0:r0 + rows_per].astype(np.float32)
-        o0 = r0 * size // R
-        o1 = min(size, (r0 + strip.shape[0]) * size // R)
-        if o1 > o0:
-            out[o0:o1] = cv2.resize(strip, (size, o1 - o0), interpolation=cv2.INTER_AREA
-                                    ).reshape(o1 - o0, size, -1)
-    return out
+def downsample(planes: np.ndarray, size: int) -> np.ndarray:
+    """Area-average square planes ``(C, R, R)`` float32 to an image ``(size, size, C)``."""
+    if planes.shape[1] == size:
+        return np.ascontiguousarray(np.moveaxis(planes, 0, 2))
+    return np.stack([cv2.resize(p, (size, size), interpolation=cv2.INTER_AREA) for p in planes],
+                    axis=2)
 
 
-def preview_png(rgba: np.ndarray, size: int, island: np.ndarray) -> bytes:
-    """8-bit sRGB preview; unobserved texels of the islands magenta, background black."""
+def island_mask(tm: TexelMap, size: int) -> np.ndarray:
+    """``(size, size)`` bool: preview pixels that are mostly island (or gutter) texels."""
+    R = tm.resolution
+    dense = np.zeros(R * R, dtype=np.float32)
+    dense[np.asarray(tm.texel)] = 1.0
+    return cv2.resize(dense.reshape(R, R), (size, size), interpolation=cv2.INTER_AREA) > 0.5
+
+
+def preview_png(small: np.ndarray, island: np.ndarray) -> bytes:
+    """8-bit sRGB preview of a downsampled RGBA texture ``(S, S, 4)`` and its island mask
+    ``(S, S)``; unobserved texels of the islands magenta, background black."""
     from capture_pipeline.exchange.images import encode_png, to_srgb8
 
-    small = downsample(rgba, size)
-    isl = cv2.resize(island.astype(np.float32), (size, size), interpolation=cv2.INTER_AREA) > 0.5
     a = small[:, :, 3]
-    rgb = small[:, :, :3]
-    unseen = isl & (a < 1e-3)
+    rgb = small[:, :, :3].copy()
+    unseen = island & (a < 1e-3)
     rgb[unseen] = UNSEEN_RGB
-    rgb[~isl] = 0
+    rgb[~island] = 0
     return encode_png(to_srgb8(rgb))
 
 
-def encode_exr(rgba: np.ndarray) -> bytes:
-    from capture_pipeline.exchange.images import write_exr
+def encode_exr(planes: np.ndarray) -> bytes:
+    """Half-float RGBA EXR of the planes ``(4, R, R)``."""
+    from capture_pipeline.exchange.images import encode_exr_planes
 
-    return write_exr(None, rgba, pixel_type="half")
+    return encode_exr_planes(planes, ("R", "G", "B", "A"), pixel_type="half")
 
 
 def _grid_stats(ft: FrameTexture, S: int) -> tuple[np.ndarray, np.ndarray]:
@@ -516,26 +490,27 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     t0 = time.perf_counter()
     tm, _ = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
     res.timing("texel_map", time.perf_counter() - t0)  # build, or read from the store
-    island = tm.scatter(np.ones(tm.n, bool), fill=False)
+    P = min(cfg.preview_size, cfg.resolution)
+    island = island_mask(tm, P) if cfg.write_preview else None
     for f in progress.track(frames, f"texture frames {frames.start}-{frames.stop - 1}"):
         avail = [c for c in cams if reader.available(c.id, f)]
         if not avail:
             raise InputError(f"frame {f}: no camera has this frame")
         ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail,
-                           lambda cid, f=f: reader.read(cid, f), cfg, store)
+                           lambda cid, f=f: reader.read_raw(cid, f), cfg, store,
+                           decode_table=reader.decode_table)
         t0 = time.perf_counter()
-        rgba = dense_rgba(tm, ft)
         if cfg.write_exr:
-            res.file(f"textures/{f:06d}.exr", encode_exr(rgba), media_type="image/x-exr")
+            res.file(f"textures/{f:06d}.exr", encode_exr(ft.planes), media_type="image/x-exr")
         if cfg.write_preview:
-            res.file(f"previews/{f:06d}.png", preview_png(rgba, min(cfg.preview_size, cfg.resolution), island),
+            res.file(f"previews/{f:06d}.png", preview_png(downsample(ft.planes, P), island),
                      media_type="image/png")
         st, dom = _grid_stats(ft, S)
         # dominant ids index the chunk's available cameras; remap to the rig camera order
         remap = np.array([cams.index(c) for c in avail] + [-1], dtype=np.int8)
         doms.append(remap[dom.astype(np.int64)])
         stats.append(st)
-        small = downsample(rgba, S)[:, :, :3].astype(np.float64)
+        small = downsample(ft.planes[:3], S).astype(np.float64)
         fsum = small if fsum is None else fsum + small
         fsq = small ** 2 if fsq is None else fsq + small ** 2
         ft.timings["encode"] = time.perf_counter() - t0  # with previews and stats

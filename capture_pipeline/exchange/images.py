@@ -141,17 +141,25 @@ def encode_exr(arr: np.ndarray, pixel_type: str = "half") -> bytes:
     ``"float"``.  The header holds only the required attributes (no ``DateTime``,
     no software name), so equal arrays give equal bytes.
     """
-    import OpenEXR  # noqa: PLC0415
-
     arr = _check_image(arr, "write_exr")
-    if pixel_type not in ("half", "float"):
-        raise ValueError(f"write_exr: pixel_type must be 'half' or 'float', got {pixel_type!r}")
-    a = np.asarray(arr, dtype=np.float32)
+    a = np.asarray(arr)
     if a.ndim == 2:
         a = a[:, :, None]
+    return encode_exr_planes(np.moveaxis(a, 2, 0), _EXR_CHANNELS[a.shape[2]], pixel_type)
+
+
+def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half") -> bytes:
+    """Channel planes ``(C, H, W)`` float named ``names`` -> bytes of a tiled (64x64, one
+    level) ZIP-compressed EXR (as :func:`encode_exr`; planes avoid an interleaved copy)."""
+    import OpenEXR  # noqa: PLC0415
+
+    if pixel_type not in ("half", "float"):
+        raise ValueError(f"write_exr: pixel_type must be 'half' or 'float', got {pixel_type!r}")
+    if planes.ndim != 3 or len(names) != planes.shape[0]:
+        raise ValueError(f"write_exr: planes {planes.shape} must be (C, H, W) with C = "
+                         f"{len(names)} names")
     dt = np.float16 if pixel_type == "half" else np.float32
-    chans = {name: np.ascontiguousarray(a[:, :, i], dtype=dt)
-             for i, name in enumerate(_EXR_CHANNELS[a.shape[2]])}
+    chans = {name: np.ascontiguousarray(planes[i], dtype=dt) for i, name in enumerate(names)}
     tiles = OpenEXR.TileDescription()
     tiles.xSize = tiles.ySize = 64
     tiles.mode = OpenEXR.ONE_LEVEL

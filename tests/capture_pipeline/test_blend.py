@@ -100,12 +100,12 @@ def test_texture_frame_on_an_independent_render():
     imgs = {c.id: render(sc, c) for c in sc.cams}
     cfg = Config(resolution=512, geometry_resolution=512, depth_scale=1.0)
     ft = texture_frame(sc.vertices, sc.faces, sc.uvs, sc.face_uvs, sc.cams, imgs.get, cfg)
-    assert ft.rgb.dtype == np.float32 and ft.coverage.shape == (ft.geo.n,)
-    rgb = ft.geo.scatter(ft.rgb, dtype=np.float32)
+    assert ft.planes.dtype == np.float32 and ft.planes.shape == (4, 512, 512)
+    rgb = np.moveaxis(ft.planes[:3], 0, 2)
     vc = ft.geo.scatter(ft.view_count, fill=0)
     m = sc.gt_valid & (vc >= 2)
     assert m.mean() > 0.3
     rms = float(np.sqrt(np.mean((rgb[m] - sc.gt[m]) ** 2)))
     assert rms < 0.01, rms
     unseen = ft.geo.scatter((ft.view_count == 0) & ft.geo.inside, fill=False)
-    assert unseen.any() and (ft.geo.scatter(ft.coverage, fill=1.0)[unseen] == 0).all()
+    assert unseen.any() and (ft.planes[3][unseen] == 0).all()
