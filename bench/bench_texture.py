@@ -224,6 +224,7 @@ def bench_peer(store_dir: Path) -> dict:
                   "texel_map_build_s": round(texel_map_s, 3),
                   "texel_map_read_s": round(tim.get("texel_map", 0.0), 3),
                   "split_s": {k: tim[k] for k in ("decode", "visibility", "sampling", "blending", "encode") if k in tim},
+                  "decode_threads_busy_s": round(tim.get("decode_threads", 0.0), 3),
                   **m_ours},
         "open3d": {**o3d_t, **m_o3d, "note": "eyeball triangles removed (their UVs overlap the face tile)"},
         "speedup": round(o3d_t["seconds"] / ours, 2),
@@ -289,9 +290,14 @@ def bench_scale(store_dir: Path) -> dict:
     timed = _child(d, store, '"texture",')          # fresh process: reads the map back
     tim = timed["timings"]
     split = {k: round(tim[k], 3) for k in ("decode", "visibility", "sampling", "blending", "encode") if k in tim}
+    threads = round(tim.get("decode_threads", 0.0), 3)
     return {"inputs": {"views": 24, "image": [4096, 3000], "texture": 8192, "frames": 1,
                        "input_generation_s": round(gen, 1)},
             "wall_s": round(timed["wall_s"], 3), "split_s": split,
+            "decode_threads_busy_s": threads,
+            "split_note": "split: the main thread's time in each part; 'decode' is its wait for the "
+                          "images, which two reader threads decode (PNG, sRGB table, Gaussian "
+                          "level) while visibility runs: decode_threads_busy_s is their summed time",
             "texel_map_read_s": round(tim.get("texel_map", 0.0), 3),
             "texel_map_build_or_read_in_parent_s": round(build, 3),
             "peak_rss_mib": round(timed["peak_rss_mib"], 1), "exr_mib": round(timed["exr_bytes"] / 2**20, 1),

@@ -34,9 +34,10 @@ on the thread count.
 from __future__ import annotations
 
 import numpy as np
-
-from numba import njit, prange, types
+from numba import types
 from numba.extending import overload
+
+from .jit import njit, prange
 
 
 #: Texels per side of the square tiles the compose kernel walks (cache blocking).

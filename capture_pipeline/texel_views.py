@@ -17,7 +17,7 @@ Every texel is written by one iteration: results do not depend on the thread cou
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from .jit import njit, prange
 
 
 @njit(cache=True, inline="always")

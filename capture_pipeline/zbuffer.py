@@ -11,7 +11,7 @@ Triangles are drawn in order in one thread, so the result is deterministic.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 
 @njit(cache=True)

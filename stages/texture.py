@@ -76,7 +76,7 @@ class Config:
                                      "of a plain average of all views (2: 1.32x)")
     detail_power: float = field_doc(1.0, "the high-band views are blended with weight^this")
     detail_min_ratio: float = field_doc(
-        0.0, "high-band views whose weight at a texel is below this fraction of the best "
+        0.25, "high-band views whose weight at a texel is below this fraction of the best "
              "view's are skipped there (each costs a 16-tap sample at full resolution)")
     cubic: bool = field_doc(True, "sample the full-resolution images (high band) bicubically "
                                   "(OpenCV a = -0.75) instead of bilinearly: bilinear "
@@ -178,6 +178,7 @@ class _Views:
         self.stack = None
         self.lows: list = [None] * len(cams)
         self.present = [False] * len(cams)
+        self.busy_s = 0.0  # summed over the reading threads
         self._lock = threading.Lock()
         self._pool = ThreadPoolExecutor(max_workers=workers)
         self.futures = [self._pool.submit(self._load, v) for v in range(len(cams))]
@@ -190,6 +191,14 @@ class _Views:
         return self.lut[img]
 
     def _load(self, v: int) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._load_one(v)
+        finally:
+            with self._lock:
+                self.busy_s += time.perf_counter() - t0
+
+    def _load_one(self, v: int) -> None:
         cam = self.cams[v]
         img = self.read(cam.id)
         if img is None:
@@ -214,8 +223,21 @@ class _Views:
                                  f"{self.stack.shape[1]} {self.stack.dtype}")
         self.stack[v] = img
         if self.level > 0:
-            self.lows[v] = lowpass_pyramid(np.ascontiguousarray(self.linear(img)), self.level)
+            if img.dtype == np.uint8:
+                # linear light in 16 bits (cv2.LUT 8U -> 16U; quantisation 8e-6) halves the
+                # bytes the pyramid reads; its first levels run on integers
+                lin16 = cv2.LUT(img, self._lut16())
+                low = lowpass_pyramid(lin16, self.level).astype(np.float32)
+                low *= np.float32(1.0 / 65535.0)
+                self.lows[v] = low
+            else:
+                self.lows[v] = lowpass_pyramid(np.ascontiguousarray(self.linear(img)), self.level)
         self.present[v] = True
+
+    def _lut16(self) -> np.ndarray:
+        if getattr(self, "_l16", None) is None:
+            self._l16 = np.clip(np.rint(self.lut[:256].astype(np.float64) * 65535.0), 0, 65535).astype(np.uint16)
+        return self._l16
 
     def wait(self, v: int) -> None:
         self.futures[v].result()
@@ -320,6 +342,7 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
         timings["sampling"] += time.perf_counter() - t0
     finally:
         views.close()
+    timings["decode_threads"] = views.busy_s
     return FrameTexture(planes, gm, view_count, weight_sum, dominant, cover_g, timings)
 
 

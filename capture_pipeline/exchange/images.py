@@ -148,9 +148,21 @@ def encode_exr(arr: np.ndarray, pixel_type: str = "half") -> bytes:
     return encode_exr_planes(np.moveaxis(a, 2, 0), _EXR_CHANNELS[a.shape[2]], pixel_type)
 
 
-def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half") -> bytes:
+def _cpus() -> int:
+    import os  # noqa: PLC0415
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half",
+                      threads: int | None = None) -> bytes:
     """Channel planes ``(C, H, W)`` float named ``names`` -> bytes of a tiled (64x64, one
-    level) ZIP-compressed EXR (as :func:`encode_exr`; planes avoid an interleaved copy)."""
+    level) ZIP-compressed EXR (as :func:`encode_exr`; planes avoid an interleaved copy).
+    Tiles are compressed on ``threads`` threads (default: the CPUs this process may use);
+    the bytes do not depend on it."""
     import OpenEXR  # noqa: PLC0415
 
     if pixel_type not in ("half", "float"):
@@ -160,6 +172,8 @@ def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half"
                          f"{len(names)} names")
     dt = np.float16 if pixel_type == "half" else np.float32
     chans = {name: np.ascontiguousarray(planes[i], dtype=dt) for i, name in enumerate(names)}
+    # tiles are written in INCREASING_Y order whatever the thread count
+    OpenEXR.set_global_thread_count(_cpus() if threads is None else max(0, int(threads)))
     tiles = OpenEXR.TileDescription()
     tiles.xSize = tiles.ySize = 64
     tiles.mode = OpenEXR.ONE_LEVEL

@@ -77,6 +77,29 @@ def test_bytes_round_trip_and_digest():
                 layout_digest(uvs, fu, 32, 3), layout_digest(uvs * 0.9, fu, 32, 2)}) == 4
 
 
+def test_open_memory_maps_the_serialised_map(tmp_path):
+    """TexelMap.open reads to_bytes' file without copying (numpy memmaps, read-only) and
+    gives the same arrays and digest; a compressed archive is refused."""
+    import zipfile
+
+    uvs, fu = _layout()
+    tm = build_texel_map(uvs, fu, 32, gutter=2)
+    p = tmp_path / "map.npz"
+    p.write_bytes(tm.to_bytes())
+    back = TexelMap.open(str(p))
+    for k in ("texel", "tri", "bary", "inside", "src"):
+        a = getattr(back, k)
+        assert isinstance(a, np.memmap) and not a.flags.writeable
+        assert np.array_equal(getattr(tm, k), a) and a.dtype == getattr(tm, k).dtype
+    assert (back.resolution, back.gutter, back.digest) == (tm.resolution, tm.gutter, tm.digest)
+    q = tmp_path / "zipped.npz"
+    with zipfile.ZipFile(p) as zin, zipfile.ZipFile(q, "w", zipfile.ZIP_DEFLATED) as zout:
+        for n in zin.namelist():
+            zout.writestr(n, zin.read(n))
+    with pytest.raises(ValueError, match="is compressed"):
+        TexelMap.open(str(q))
+
+
 def test_store_cache_builds_once(tmp_path, monkeypatch):
     """With a store, a map is built once, stored content-addressed, and read back (not
     rebuilt) by a fresh process memo."""

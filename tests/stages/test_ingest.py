@@ -121,3 +121,16 @@ def test_wrong_resolution(tmp_path, store):
 def test_bad_capture_json(tmp_path, store):
     _expect(tmp_path, store, r"capture.json: missing field 'fps'",
             lambda cap: (cap / "capture.json").write_text('{"frame_count": 3}'))
+
+
+@pytest.mark.parametrize("transfer", ["srgb", "linear"])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_decode_table_is_what_read_applies(transfer, dtype):
+    """FrameReader.decode_table(dtype)[codes] == to_linear(codes) (what read() returns for
+    read_raw()'s images): the texture stage keeps frames as read and decodes per tap."""
+    from capture_pipeline.frames import decode_table, to_linear
+
+    codes = np.random.default_rng(0).integers(0, np.iinfo(dtype).max + 1, (5, 7, 3)).astype(dtype)
+    np.testing.assert_array_equal(decode_table(dtype, transfer)[codes], to_linear(codes, transfer, 8))
+    with pytest.raises(ValueError, match="only uint8/uint16"):
+        decode_table(np.float32, transfer)

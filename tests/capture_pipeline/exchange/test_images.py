@@ -83,6 +83,21 @@ def test_exr_in_memory_deterministic_tiled_no_datetime(tmp_path):
     assert all(ch.pixels.dtype == np.float16 for ch in f.channels().values())
 
 
+def test_exr_planes_equal_the_interleaved_writer():
+    """encode_exr_planes((C, H, W)) writes the same bytes as encode_exr((H, W, C)) (the
+    texture stage writes planes), whatever OpenEXR's thread count; bad shapes refused."""
+    import OpenEXR
+
+    a = np.random.default_rng(4).uniform(0, 2, size=(130, 200, 4)).astype(np.float32)
+    planes = np.ascontiguousarray(np.moveaxis(a, 2, 0))
+    ref = im.encode_exr(a)
+    assert im.encode_exr_planes(planes, ("R", "G", "B", "A"), threads=0) == ref
+    assert im.encode_exr_planes(planes, ("R", "G", "B", "A"), threads=2) == ref
+    assert OpenEXR.global_thread_count() == 2
+    with pytest.raises(ValueError, match=r"planes \(4, 130, 200\) must be \(C, H, W\) with C = 3"):
+        im.encode_exr_planes(planes, ("R", "G", "B"))
+
+
 def test_exr_single_channel_roundtrip_and_name_order(tmp_path):
     """A (H, W) array is stored as channel Y and read back as (H, W, 1), exactly for
     half-representable values."""
