@@ -74,15 +74,18 @@ class FrameReader:
     def available(self, cam: str, frame: int) -> bool:
         return self.entry(cam, frame) is not None
 
-    def read_raw(self, cam: str, frame: int) -> np.ndarray:
-        """The decoded file (uint8/uint16/float32), no transfer undone."""
+    def read_raw(self, cam: str, frame: int, bgr: bool = False) -> np.ndarray:
+        """The decoded file (uint8/uint16/float32), no transfer undone; ``bgr``: colour
+        channels in OpenCV's B, G, R order (no channel-swap copy)."""
         e = self.entry(cam, frame)
         if e is None:
             raise InputError(f"camera {cam} frame {frame}: dropped by the recorder")
         if isinstance(e, dict):  # a video stream
-            return _video_frame(self.view, e["digest"], e["ext"], frame)
+            img = _video_frame(self.view, e["digest"], e["ext"], frame)
+            return np.ascontiguousarray(img[:, :, ::-1]) if bgr and img.ndim == 3 else img
         rel, digest, _size = e
-        return decode_image(self.view.blob(digest), "." + rel.rsplit(".", 1)[-1], f"camera {cam} frame {frame} ({rel})")
+        return decode_image(self.view.blob(digest), "." + rel.rsplit(".", 1)[-1],
+                            f"camera {cam} frame {frame} ({rel})", bgr=bgr)
 
     def read(self, cam: str, frame: int) -> np.ndarray:
         return to_linear(self.read_raw(cam, frame), self.transfer, self.bit_depth)

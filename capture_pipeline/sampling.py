@@ -73,7 +73,8 @@ def _cubic_w(t):
 
 @njit(cache=True, inline="always")
 def _clampi(i, n):
-    return 0 if i < 0 else (n - 1 if i >= n else i)
+    # unsigned: array indexing then skips its negative-index wraparound branch
+    return np.uintp(0 if i < 0 else (n - 1 if i >= n else i))
 
 
 @njit(cache=True, inline="always")
@@ -175,9 +176,10 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lows,
                 wmax = max(wmax, w)
             wmin = max(wmax * min_ratio, np.float32(1e-30))
             for k in range(K):
-                v = topi[k, g]
-                if v < 0:
+                vs = topi[k, g]
+                if vs < 0:
                     break
+                v = np.uintp(vs)
                 a00 = wd[v, ya, xa]
                 a01 = wd[v, ya, xb]
                 a10 = wd[v, yb, xa]

@@ -248,14 +248,16 @@ class _Views:
 
 def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
                   face_uvs: np.ndarray, cams: list[RigCamera], read, cfg: Config,
-                  store=None, decode_table=None) -> FrameTexture:
+                  store=None, decode_table=None, bgr: bool = False) -> FrameTexture:
     """Texture one frame.
 
     ``vertices (V, 3)`` mm, ``faces (F, 3)``, packed ``uvs (T, 2)``, ``face_uvs (F, 3)``;
     ``cams`` the cameras to use; ``read(cam_id)`` -> the camera's frame, ``(H, W, 3)``
     float32 linear RGB or the file's uint8/uint16 codes (then ``decode_table(dtype)``
-    gives the table decoding them to linear), or None when that camera's frame is missing.  Every image is read on two
-    threads while the visibility pass runs, and kept (as read) until the frame is done.
+    gives the table decoding them to linear), or None when that camera's frame is
+    missing; with ``bgr`` the images' channels are in OpenCV's B, G, R order (the colour
+    matrices are permuted to match).  Every image is read on two threads while the
+    visibility pass runs, and kept (as read) until the frame is done.
     """
     from capture_pipeline.sampling import compose, copy_gutter, low_band
     from capture_pipeline.texel_views import interpolate as fast_interpolate, top_views, view_pass
@@ -299,6 +301,10 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
         topi = topi[:K]
         lnum = np.zeros((GG, 3), dtype=np.float32)
         lden = np.zeros(GG, dtype=np.float32)
+        # per view camera -> common RGB; for B, G, R images the input columns are swapped
+        colour = np.stack([c.colour for c in cams]).astype(np.float32)
+        if bgr:
+            colour = np.ascontiguousarray(colour[:, :, [2, 1, 0, 3]])
         timings["blending"] += time.perf_counter() - t0
 
         # low band: every view's level-L image at the geometry texels it sees
@@ -314,7 +320,7 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
             # L = 0: a plain average of the full images as read (decoded per tap)
             img = views.lows[v] if L > 0 else views.stack[v]
             low_band(wd[v], pxd[v], img, views.lut if L == 0 else np.zeros(0, np.float32),
-                     cam.colour, L, cfg.cubic and L == 0, lnum, lden)
+                     colour[v], L, cfg.cubic and L == 0, lnum, lden)
             timings["sampling"] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -334,7 +340,6 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
         lows = (np.stack([lw if lw is not None else np.zeros_like(next(x for x in views.lows if x is not None))
                           for lw in views.lows]) if L > 0 and any(x is not None for x in views.lows)
                 else np.zeros((V, 1, 1, 3), np.float32))
-        colour = np.stack([c.colour for c in cams]).astype(np.float32)
         compose(lay.inside, low_d, cover_d.reshape(G, G), topi, pxd.reshape(V, G, G, 2),
                 wd.reshape(V, G, G), stack, views.lut, lows, colour, L, cfg.cubic,
                 cfg.detail_power, planes, cfg.detail_min_ratio)
@@ -520,8 +525,8 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         if not avail:
             raise InputError(f"frame {f}: no camera has this frame")
         ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail,
-                           lambda cid, f=f: reader.read_raw(cid, f), cfg, store,
-                           decode_table=reader.decode_table)
+                           lambda cid, f=f: reader.read_raw(cid, f, bgr=True), cfg, store,
+                           decode_table=reader.decode_table, bgr=True)
         t0 = time.perf_counter()
         if cfg.write_exr:
             res.file(f"textures/{f:06d}.exr", encode_exr(ft.planes), media_type="image/x-exr")
