@@ -8,8 +8,9 @@ pixel on an edge shared by two triangles goes to one of them).
 Rasterisation is done without a Python loop over pixels or triangles: each chunk of
 triangles expands to the pixel centres of its bounding boxes (``np.repeat`` + offsets),
 barycentrics are evaluated for all candidates at once, and the inside ones are kept.
-Depth buffers resolve overlaps with a scatter-min (``torch.Tensor.scatter_reduce_``,
-``amin``) of perspective-correct depth.
+UV maps resolve overlaps with a scatter-min (``torch.Tensor.scatter_reduce_``, ``amin``)
+of the triangle index; depth buffers are drawn by a compiled loop over the triangles
+(:mod:`capture_pipeline.zbuffer`) keeping the smaller perspective-correct depth.
 
 Reference: Pineda, "A Parallel Algorithm for Polygon Rasterization", SIGGRAPH 1988 (edge
 functions); perspective-correct depth by interpolating ``1/z`` in screen space.
@@ -148,9 +149,10 @@ def depth_buffer(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, width: int, h
     ``xy (V, 2)`` pixel positions of the vertices, ``z (V,)`` their camera depths (mm,
     > 0 in front of the camera).  Triangles with any vertex behind the camera (z <= 0 or
     NaN pixel) are dropped.  Returns ``(H, W) float32`` depth with ``inf`` where the
-    mesh does not cover the pixel centre.  Compiled (numba): one pass over the triangles
-    in order, each testing the pixel centres of its bounding box with the edge functions
-    of :func:`_edge_coefficients` and keeping the smaller perspective-correct depth.
+    mesh does not cover the pixel centre.  Compiled (:mod:`capture_pipeline.zbuffer`):
+    one pass over the triangles in order, each testing the pixel centres of its bounding
+    box with the edge functions of :func:`_edge_coefficients` and keeping the smaller
+    perspective-correct depth.
     """
     xy = np.asarray(xy, dtype=np.float64)
     z = np.asarray(z, dtype=np.float64)
@@ -158,13 +160,9 @@ def depth_buffer(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, width: int, h
     _check(xy, faces, width, height, "depth_buffer")
     if z.shape != (len(xy),):
         raise ValueError(f"depth_buffer: z must have shape ({len(xy)},), got {z.shape}")
-    good = (z[faces] > 0).all(axis=1) & np.isfinite(xy[faces]).all(axis=(1, 2))
-    faces = np.ascontiguousarray(faces[good])
-    tri_xy = np.ascontiguousarray(xy[faces])
-    coef = np.ascontiguousarray(_edge_coefficients(tri_xy))
-    inv_z = np.ascontiguousarray(1.0 / z[faces])
-    buf = np.full((int(height), int(width)), np.inf, dtype=np.float32)
     from .zbuffer import zbuffer  # numba: imported only when a depth buffer is drawn
 
-    zbuffer(tri_xy, coef, inv_z, buf, _EDGE_EPS)
+    buf = np.full((int(height), int(width)), np.inf, dtype=np.float32)
+    zbuffer(np.ascontiguousarray(xy), np.ascontiguousarray(z), np.ascontiguousarray(faces), buf,
+            _EDGE_EPS)
     return buf

@@ -389,7 +389,7 @@ def preview_png(small: np.ndarray, island: np.ndarray) -> bytes:
     unseen = island & (a < 1e-3)
     rgb[unseen] = UNSEEN_RGB
     rgb[~island] = 0
-    return encode_png(to_srgb8(rgb))
+    return encode_png(to_srgb8(rgb), compression=1)  # a preview: speed over size
 
 
 def encode_exr(planes: np.ndarray) -> bytes:
