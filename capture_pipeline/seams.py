@@ -130,14 +130,49 @@ def seam_step(texture: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray,
     return float(d.mean()) if d.size else float("nan")
 
 
-def interior_step(texture: np.ndarray, inside: np.ndarray) -> float:
-    """Mean absolute difference (per channel) of 4-neighbour texel pairs inside islands."""
-    t = np.asarray(texture, dtype=np.float32)
+#: Texels per strip in :func:`interior_step` (bounds its temporaries).
+_STRIP_TEXELS = 1 << 22
+
+
+def interior_step(texture: np.ndarray, inside: np.ndarray, channels_first: bool = False,
+                  row_stride: int = 1) -> float:
+    """Mean absolute difference (per channel) of 4-neighbour texel pairs inside islands.
+
+    ``texture (R, R, C)``, or planes ``(C, R, R)`` with ``channels_first``; evaluated a
+    strip of rows at a time (bounded memory at 8K).  ``row_stride`` > 1 estimates it from
+    every ``row_stride``-th row (its horizontal pairs and its pairs with the next row)."""
+    t = np.asarray(texture)
     if t.ndim == 2:
-        t = t[:, :, None]
-    dh = np.abs(t[:, 1:] - t[:, :-1]).mean(axis=2)[inside[:, 1:] & inside[:, :-1]]
-    dv = np.abs(t[1:] - t[:-1]).mean(axis=2)[inside[1:] & inside[:-1]]
-    return float(np.concatenate([dh, dv]).mean())
+        t = t[None] if channels_first else t[:, :, None]
+    planes = t if channels_first else np.moveaxis(t, 2, 0)
+    inside = np.asarray(inside, bool)
+    C, H, W = planes.shape
+    if row_stride > 1:
+        rows = np.arange(0, H - 1, int(row_stride))
+        a, b = planes[:, rows].astype(np.float32), planes[:, rows + 1].astype(np.float32)
+        ma, mb = inside[rows], inside[rows + 1]
+        mh = ma[:, 1:] & ma[:, :-1]
+        mv = ma & mb
+        dh = sum(np.abs(np.diff(a[c], axis=1)) for c in range(C)) / C
+        dv = sum(np.abs(a[c] - b[c]) for c in range(C)) / C
+        count = int(mh.sum()) + int(mv.sum())
+        total = float(dh[mh].sum(dtype=np.float64)) + float(dv[mv].sum(dtype=np.float64))
+        return total / count if count else float("nan")
+    total, count = 0.0, 0
+    step = max(1, _STRIP_TEXELS // max(W, 1))
+    for r0 in range(0, H, step):
+        r1 = min(H, r0 + step + 1)  # one row of overlap for the vertical pairs
+        blk = planes[:, r0:r1].astype(np.float32)
+        m = inside[r0:r1]
+        mh = m[:, 1:] & m[:, :-1]
+        mv = m[1:] & m[:-1]
+        dh = sum(np.abs(np.diff(blk[c], axis=1)) for c in range(C)) / C
+        dv = sum(np.abs(np.diff(blk[c], axis=0)) for c in range(C)) / C
+        if r1 < H:  # the overlap row's horizontal pairs belong to the next strip
+            mh[-1] = False
+        total += float(dh[mh].sum(dtype=np.float64)) + float(dv[mv].sum(dtype=np.float64))
+        count += int(mh.sum()) + int(mv.sum())
+    return total / count if count else float("nan")
 
 
 def psnr(a: np.ndarray, b: np.ndarray, peak: float = 1.0) -> float:
@@ -197,8 +232,10 @@ def masked_ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray, data_range: floa
 
 def seam_ratio(texture: np.ndarray, faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray,
                owner: np.ndarray | None = None, vertices: np.ndarray | None = None,
-               weight: np.ndarray | None = None, per_edge: int = 4) -> dict:
-    """Seam visibility of a texture ``(R, R, C)`` (row 0 at the top).
+               weight: np.ndarray | None = None, per_edge: int = 4,
+               channels_first: bool = False) -> dict:
+    """Seam visibility of a texture ``(R, R, C)`` (row 0 at the top; planes ``(C, R, R)``
+    with ``channels_first``).
 
     ``seam``: mean absolute step between the two sides of every seam, each sampled half a
     texel inside its island (so the pair is one texel apart on the surface).  ``near``:
@@ -209,8 +246,9 @@ def seam_ratio(texture: np.ndarray, faces: np.ndarray, face_uvs: np.ndarray, uvs
     (R, R) drops samples whose weight is below 0.999 (e.g. coverage).  Returns
     ``{"seam", "near", "ratio", "n"}``.
     """
-    R = texture.shape[0]
-    img = np.ascontiguousarray(texture, dtype=np.float32)
+    R = texture.shape[1] if channels_first else texture.shape[0]
+    planes = (texture if channels_first else
+              np.moveaxis(np.asarray(texture).reshape(R, R, -1), 2, 0))
     kw = dict(per_edge=per_edge, vertices=vertices, return_faces=True)
     a0, b0, fa, fb = seam_samples(faces, face_uvs, uvs, R, inset=0.5, **kw)
     a1, b1, _, _ = seam_samples(faces, face_uvs, uvs, R, inset=1.5, **kw)
@@ -221,7 +259,9 @@ def seam_ratio(texture: np.ndarray, faces: np.ndarray, face_uvs: np.ndarray, uvs
         a0, b0, a1, b1 = a0[keep], b0[keep], a1[keep], b1[keep]
 
     def at(u):
-        return sample(img, uv_to_pixel(u, R, R).astype(np.float32)).reshape(len(u), -1)
+        px = uv_to_pixel(u, R, R).astype(np.float32)
+        return np.stack([sample(np.ascontiguousarray(p, dtype=np.float32), px).reshape(-1)
+                         for p in planes], axis=1)
 
     ca0, cb0, ca1, cb1 = at(a0), at(b0), at(a1), at(b1)
     ok = np.ones(len(a0), bool)

@@ -45,7 +45,7 @@ from capture_pipeline.texel_map import TexelMap, get_texel_map, stored_digest
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps
 
-VERSION = "7"  # 7: compiled kernels (numba): exact sub-pixel cubic taps, positions averaged over the corners a view sees
+VERSION = "7"  # 7: compiled kernels (numba): exact sub-pixel cubic taps, positions averaged over the corners a view sees; QA frame measured in its chunk
 
 
 @dataclass(frozen=True)
@@ -371,11 +371,14 @@ def downsample(planes: np.ndarray, size: int) -> np.ndarray:
                     axis=2)
 
 
-def island_mask(tm: TexelMap, size: int) -> np.ndarray:
-    """``(size, size)`` bool: preview pixels that are mostly island (or gutter) texels."""
+def island_mask(tm: TexelMap, size: int, inside_only: bool = False) -> np.ndarray:
+    """``(size, size)`` bool: pixels of a ``size`` grid that are mostly island (and, unless
+    ``inside_only``, gutter) texels."""
     R = tm.resolution
     dense = np.zeros(R * R, dtype=np.float32)
-    dense[np.asarray(tm.texel)] = 1.0
+    dense[np.asarray(tm.texel)] = np.asarray(tm.inside, np.float32) if inside_only else 1.0
+    if size == R:
+        return dense.reshape(R, R) > 0.5
     return cv2.resize(dense.reshape(R, R), (size, size), interpolation=cv2.INTER_AREA) > 0.5
 
 
@@ -520,6 +523,8 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     res.timing("texel_map", time.perf_counter() - t0)  # build, or read from the store
     P = min(cfg.preview_size, cfg.resolution)
     island = island_mask(tm, P) if cfg.write_preview else None
+    first, last = frame_range(inputs, cfg)
+    qa = min(max(cfg.qa_frame, first), last - 1)
     for f in progress.track(frames, f"texture frames {frames.start}-{frames.stop - 1}"):
         avail = [c for c in cams if reader.available(c.id, f)]
         if not avail:
@@ -541,7 +546,9 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         small = downsample(ft.planes[:3], S).astype(np.float64)
         fsum = small if fsum is None else fsum + small
         fsq = small ** 2 if fsq is None else fsq + small ** 2
-        ft.timings["encode"] = time.perf_counter() - t0  # with previews and stats
+        if f == qa:  # the QA frame's full-resolution measures, while it is in memory
+            _qa_frame(res, ft.planes, tm, ms, f)
+        ft.timings["encode"] = time.perf_counter() - t0  # with previews, stats and QA
         timings.append({"frame": f, **{k: round(v, 4) for k, v in ft.timings.items()}})
     start = frames.start
     res.array(f"stats/{start:06d}.npy", np.stack(stats), units="views, weight, coverage")
@@ -557,9 +564,29 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     return res
 
 
+def _qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, ms: "MeshSequence", f: int) -> None:
+    """Seam and interior steps (``qa/frame.json``) and the 100% crops
+    (``qa/crops/<name>.npy``, float16 linear RGB) of the QA frame, from its planes."""
+    from capture_pipeline.seams import interior_step, seam_ratio
+
+    R = tm.resolution
+    inside = np.zeros(R * R, dtype=bool)
+    inside[np.asarray(tm.texel)[np.asarray(tm.inside)]] = True
+    owner = tm.scatter(np.where(tm.inside, tm.tri, -1), fill=-1)
+    sr = seam_ratio(planes[:3], ms.faces, ms.face_uvs, ms.uvs, owner=owner,
+                    vertices=ms.vertices(f), weight=planes[3], channels_first=True)
+    del owner
+    full = inside.reshape(R, R) & (planes[3] > 0.999)
+    # every row up to 2K, above that an estimate from every (R / 2048)-th row
+    res.json("qa/frame.json", {"frame": f, "seam": sr, "interior_step": interior_step(
+        planes[:3], full, channels_first=True, row_stride=max(1, R // 2048))})
+    for name, (u, v) in CROPS.items():
+        res.array(f"qa/crops/{name}.npy", _crop(planes, u, v, 256).astype(np.float16),
+                  units="linear RGB")
+
+
 def finalize(inputs, cfg: Config, chunks: list) -> Result:
     from capture_pipeline.exchange.images import decode_image, encode_png, to_srgb8
-    from capture_pipeline.seams import interior_step, seam_ratio
     from capture_pipeline.thresholds import TEXTURE_MIN_OBSERVED, TEXTURE_SEAM_RATIO_MAX
 
     ms = MeshSequence(inputs["meshes"])
@@ -572,12 +599,11 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
     stored = stored_digest(store, tm.digest)
     if stored is not None:  # keep the shared texel map alive (GC) and visible in provenance
         res.ref("texel_map.npz", *stored)
-    R = tm.resolution
-    island = tm.scatter(tm.inside, fill=False)
     # per-frame stats and flicker over the sequence
     fsum = fsq = None
 
-    qa_stats = qa_dom = exr = None
+    qa_stats = qa_dom = exr = qa_json = None
+    crops: dict = {}
     for c in chunks:
         for m in c.members():
             if m.startswith("flicker/"):
@@ -590,9 +616,12 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
         if start <= qa < start + len(st):
             qa_stats = st[qa - start].astype(np.float32)
             qa_dom = c.array(f"dominant/{start:06d}.npy")[qa - start]
-            exr = c.bytes(f"textures/{qa:06d}.exr") if f"textures/{qa:06d}.exr" in c.members() else None
+            qa_json = c.json("qa/frame.json")
+            crops = {n: c.array(f"qa/crops/{n}.npy") for n in CROPS}
+            if inputs.get("gt_textures") is not None and f"textures/{qa:06d}.exr" in c.members():
+                exr = c.bytes(f"textures/{qa:06d}.exr")
     S = qa_stats.shape[0]
-    isl_s = cv2.resize(island.astype(np.float32), (S, S), interpolation=cv2.INTER_AREA) > 0.5
+    isl_s = island_mask(tm, S, inside_only=True)
     vc, cov = qa_stats[:, :, 0], qa_stats[:, :, 2]
     res.metric("observed_fraction", float((vc[isl_s] > 0).mean()), threshold=TEXTURE_MIN_OBSERVED,
                compare=">=", label="island texels seen by at least one camera (QA frame)",
@@ -612,25 +641,20 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
     res.figure("coverage", encode_png(_colormap(cov)), caption="coverage (alpha) of the QA frame")
     res.figure("dominant_camera", encode_png(_camera_colours(qa_dom)),
                caption="camera with the largest weight per texel (QA frame); black = unseen")
-    if exr is not None:
+    sr = qa_json["seam"]
+    res.metric("seam_ratio", sr["ratio"], threshold=TEXTURE_SEAM_RATIO_MAX,
+               label="mean colour step across UV seams / between neighbouring texels "
+                     "inside the islands at the seams (fully covered texels, QA frame)",
+               headline=True)
+    res.metric("seam_step", sr["seam"], unit="linear", label="mean colour step across UV seams")
+    res.metric("interior_step", qa_json["interior_step"], unit="linear",
+               label="mean step between neighbouring fully covered texels (all islands)")
+    for name, crop in crops.items():
+        res.figure(f"crop_{name}", encode_png(to_srgb8(crop.astype(np.float32))),
+                   caption=f"100% crop ({name}) of frame {qa}")
+    if exr is not None:  # ground truth given: compare at full resolution
         tex = decode_image(exr, ".exr", f"textures/{qa:06d}.exr")
-        owner = tm.scatter(np.where(tm.inside, tm.tri, -1), fill=-1)
-        sr = seam_ratio(tex[:, :, :3], ms.faces, ms.face_uvs, ms.uvs, owner=owner,
-                        vertices=ms.vertices(qa), weight=tex[:, :, 3])
-        res.metric("seam_ratio", sr["ratio"], threshold=TEXTURE_SEAM_RATIO_MAX,
-                   label="mean colour step across UV seams / between neighbouring texels "
-                         "inside the islands at the seams (fully covered texels, QA frame)",
-                   headline=True)
-        res.metric("seam_step", sr["seam"], unit="linear", label="mean colour step across UV seams")
-        s_in = interior_step(tex[:, :, :3], island & (tex[:, :, 3] > 0.999))
-        res.metric("interior_step", s_in, unit="linear",
-                   label="mean step between neighbouring fully covered texels (all islands)")
-        for name, (u, v) in CROPS.items():
-            res.figure(f"crop_{name}", encode_png(to_srgb8(_crop(tex, u, v, 256))),
-                       caption=f"100% crop ({name}) of frame {qa}")
-        gt_dir = inputs.get("gt_textures")
-        if gt_dir is not None:
-            _gt_qa(res, gt_dir, qa, tex, qa_stats, island)
+        _gt_qa(res, inputs["gt_textures"], qa, tex, qa_stats, tm.scatter(tm.inside, fill=False))
     return res
 
 
@@ -672,13 +696,14 @@ def _gt_qa(res: Result, gt_dir, qa: int, tex: np.ndarray, stats: np.ndarray,
 CROPS = {"eye": (0.177, 0.717), "lips": (0.25, 0.435), "cheek": (0.153, 0.519)}
 
 
-def _crop(tex: np.ndarray, u: float, v: float, size: int) -> np.ndarray:
-    R = tex.shape[0]
+def _crop(planes: np.ndarray, u: float, v: float, size: int) -> np.ndarray:
+    """``(size, size, 3)`` float32 crop of planes ``(C, R, R)`` centred on packed UV (u, v)."""
+    R = planes.shape[1]
     size = min(size, R)
     c, r = int(u * R), int((1 - v) * R)
     r0 = int(np.clip(r - size // 2, 0, R - size))
     c0 = int(np.clip(c - size // 2, 0, R - size))
-    return tex[r0:r0 + size, c0:c0 + size, :3].astype(np.float32)
+    return np.moveaxis(planes[:3, r0:r0 + size, c0:c0 + size], 0, 2).astype(np.float32)
 
 
 def _colormap(x: np.ndarray) -> np.ndarray:

@@ -82,3 +82,22 @@ def test_bad_shapes():
         ssim_map(np.zeros((4, 4)), np.zeros((5, 4)))
     with pytest.raises(ValueError, match=r"faces and face_uvs must both be \(F, 3\)"):
         seam_samples(np.zeros((2, 3), int), np.zeros((3, 3), int), np.zeros((4, 2)), 16)
+
+
+def test_interior_step_strips_and_planes_equal_the_plain_formula(monkeypatch):
+    """The strip-wise evaluation (rows overlapping by one) equals the whole-image formula
+    on a random texture and mask, as (R, R, C) and as planes (C, R, R)."""
+    rng = np.random.default_rng(3)
+    t = rng.random((300, 257, 3)).astype(np.float32)
+    m = rng.random((300, 257)) < 0.7
+    dh = np.abs(t[:, 1:] - t[:, :-1]).mean(axis=2)[m[:, 1:] & m[:, :-1]]
+    dv = np.abs(t[1:] - t[:-1]).mean(axis=2)[m[1:] & m[:-1]]
+    ref = float(np.concatenate([dh, dv]).mean())
+    import capture_pipeline.seams as S
+
+    assert S.interior_step(t, m) == pytest.approx(ref, rel=1e-6)
+    monkeypatch.setattr(S, "_STRIP_TEXELS", 257 * 7)  # strips of 7 rows
+    assert S.interior_step(t, m) == pytest.approx(ref, rel=1e-6)
+    # every 3rd row: an estimate of the same mean (random texture: within 2 %)
+    assert S.interior_step(t, m, row_stride=3) == pytest.approx(ref, rel=0.02)
+    assert S.interior_step(np.ascontiguousarray(np.moveaxis(t, 2, 0)), m, channels_first=True) == pytest.approx(ref, rel=1e-6)
