@@ -141,6 +141,7 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lows,
     for tile in prange(nt * nt):
       r0 = (tile // nt) * _TILE
       c0 = (tile % nt) * _TILE
+      wk = np.empty(max(K, 1), dtype=np.float32)  # the K views' weights at one texel
       for r in range(r0, min(R, r0 + _TILE)):
         gy = (np.float32(r) + half) * s - half
         y0 = np.floor(gy)
@@ -167,26 +168,27 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lows,
             hn2 = zero
             hd = zero
             wmax = zero
-            for k in range(K):
-                v = topi[k, g]
-                if v < 0:
-                    break
-                w = (wd[v, ya, xa] * w00 + wd[v, ya, xb] * w01 + wd[v, yb, xa] * w10
-                     + wd[v, yb, xb] * w11)
-                wmax = max(wmax, w)
-            wmin = max(wmax * min_ratio, np.float32(1e-30))
+            nk = 0
             for k in range(K):
                 vs = topi[k, g]
                 if vs < 0:
                     break
                 v = np.uintp(vs)
+                w = (wd[v, ya, xa] * w00 + wd[v, ya, xb] * w01 + wd[v, yb, xa] * w10
+                     + wd[v, yb, xb] * w11)
+                wk[k] = w
+                nk += 1
+                wmax = max(wmax, w)
+            wmin = max(wmax * min_ratio, np.float32(1e-30))
+            for k in range(nk):
+                w = wk[k]
+                if w < wmin:
+                    continue
+                v = np.uintp(topi[k, g])
                 a00 = wd[v, ya, xa]
                 a01 = wd[v, ya, xb]
                 a10 = wd[v, yb, xa]
                 a11 = wd[v, yb, xb]
-                w = a00 * w00 + a01 * w01 + a10 * w10 + a11 * w11
-                if w < wmin:
-                    continue
                 # position: bilinear over the corners this view sees
                 sw = zero
                 px = zero
