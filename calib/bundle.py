@@ -48,7 +48,7 @@ class BAResult:
     iterations: int
     seconds: float
     rejected_views: list              # (cam, pose, reason) dropped whole after the first solve
-    cov: np.ndarray | None = None     # (n, n) covariance of every unknown (layout below)
+    cov: "Covariance | None" = None   # covariance of every unknown (block form, layout below)
     layout: dict | None = None        # {"free": (9,) bool, "intr": {cam: col}, "extr": {cam: col}, "pose": {pose: col}}
 
 
@@ -108,11 +108,29 @@ def _extr(L: _Layout, x: np.ndarray, c: int) -> tuple[np.ndarray, np.ndarray]:
     return x[k:k + 3], x[k + 3:k + 6]
 
 
-def _evaluate(L: _Layout, x: np.ndarray, views, obj_pts, want_jac: bool):
-    """Residuals (2N,) and, if asked, the sparse Jacobian (2N, n)."""
-    res = []
-    rows, cols, vals = [], [], []
+def _pattern(L: _Layout, views) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column of every Jacobian entry :func:`_evaluate` produces, in its order
+    (they depend on the views and the layout only, so they are built once per solve)."""
+    rows, cols = [], []
     row0 = 0
+    for (c, p, ids, _) in views:
+        n2 = 2 * len(ids)
+        rr = np.arange(row0, row0 + n2)
+        blocks = [(L.intr0[c], L.nf), (L.pose0[p], 6)]
+        if c in L.extr0:
+            blocks.append((L.extr0[c], 6))
+        for c0, w in blocks:
+            rows.append(np.repeat(rr, w))
+            cols.append(np.tile(np.arange(c0, c0 + w), n2))
+        row0 += n2
+    return np.concatenate(rows), np.concatenate(cols)
+
+
+def _evaluate(L: _Layout, x: np.ndarray, views, obj_pts, want_jac: bool, pattern=None):
+    """Residuals (2N,) and, if asked, the sparse Jacobian (2N, n); ``pattern`` is
+    :func:`_pattern`'s output for these views (computed here when not given)."""
+    res = []
+    vals = []
     intr_cols_local = np.where(L.free)[0]  # which of the 9 intrinsics are unknowns
     for (c, p, ids, px) in views:
         K, d = _intr(L, x, c)
@@ -125,26 +143,17 @@ def _evaluate(L: _Layout, x: np.ndarray, views, obj_pts, want_jac: bool):
         proj, J = cv2.projectPoints(X, r3, t3, K, d)
         res.append((proj.reshape(-1, 2) - px).ravel())
         if want_jac:
-            n2 = 2 * len(ids)
             dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = out[2:]
             Jr, Jt = J[:, 0:3], J[:, 3:6]
-            blocks = []
-            blocks.append((L.intr0[c], J[:, 6:15][:, intr_cols_local]))
-            blocks.append((k, np.hstack([Jr @ dr3dr1 + Jt @ dt3dr1, Jr @ dr3dt1 + Jt @ dt3dt1])))
+            vals.append(J[:, 6:15][:, intr_cols_local].ravel())
+            vals.append(np.hstack([Jr @ dr3dr1 + Jt @ dt3dr1, Jr @ dr3dt1 + Jt @ dt3dt1]).ravel())
             if c in L.extr0:
-                blocks.append((L.extr0[c], np.hstack([Jr @ dr3dr2 + Jt @ dt3dr2, Jr @ dr3dt2 + Jt @ dt3dt2])))
-            rr = np.arange(row0, row0 + n2)
-            for c0, B in blocks:
-                w = B.shape[1]
-                rows.append(np.repeat(rr, w))
-                cols.append(np.tile(np.arange(c0, c0 + w), n2))
-                vals.append(B.ravel())
-            row0 += n2
+                vals.append(np.hstack([Jr @ dr3dr2 + Jt @ dt3dr2, Jr @ dr3dt2 + Jt @ dt3dt2]).ravel())
     r = np.concatenate(res)
     if not want_jac:
         return r, None
-    J = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                      shape=(len(r), L.n))
+    rows, cols = pattern if pattern is not None else _pattern(L, views)
+    J = sp.csr_matrix((np.concatenate(vals), (rows, cols)), shape=(len(r), L.n))
     return r, J
 
 
@@ -156,30 +165,115 @@ def _huber_weights(r: np.ndarray, delta: float) -> tuple[np.ndarray, float]:
     return np.repeat(w, 2), float(cost)
 
 
-def _solve(H, g):
-    if H.shape[0] <= 5000:
-        Hd = H.toarray() if sp.issparse(H) else H
+class _Normal:
+    """The normal matrix ``H = J^T W J`` (sparse) split at column ``m``: cameras' unknowns
+    before, board poses' after.  Each residual involves one board pose, so the pose part
+    is block diagonal (6 x 6 per pose): ``A`` (m, m) and ``B`` (m, 6P) are kept dense,
+    the pose blocks as ``(P, 6, 6)``; the full ``(n, n)`` matrix is never formed."""
+
+    def __init__(self, H: sp.spmatrix, m: int):
+        H = sp.csr_matrix(H)
+        self.m, self.n = m, H.shape[0]
+        self.P = (self.n - m) // 6
+        self.diag = H.diagonal()
+        # Jacobi scaling (unit diagonal): the unknowns' units differ by ~1e15 in H
+        # (pixels of focal length against k3), which an unscaled inverse does not survive
+        self.s = 1.0 / np.sqrt(np.maximum(self.diag, 1e-300))
+        Hs = sp.diags(self.s) @ H @ sp.diags(self.s)
+        self.A = Hs[:m, :m].toarray()
+        self.B = Hs[:m, m:].toarray()
+        Dc = sp.coo_matrix(Hs[m:, m:])
+        self.Dd = np.zeros((self.P, 6, 6))
+        np.add.at(self.Dd, (Dc.row // 6, Dc.row % 6, Dc.col % 6), Dc.data)
+
+    def _parts(self, damp: np.ndarray | None):
+        """Schur complement ``S``, pose blocks' inverses and ``B D^-1``, all scaled."""
+        A, Dd = self.A, self.Dd
+        if damp is not None:
+            ds = damp * self.s ** 2
+            A = A + np.diag(ds[:self.m])
+            Dd = Dd + ds[self.m:].reshape(self.P, 6)[:, :, None] * np.eye(6)
         try:
-            return np.linalg.solve(Hd, g)
+            Dinv = np.linalg.inv(Dd)
         except np.linalg.LinAlgError:
-            return np.linalg.lstsq(Hd, g, rcond=None)[0]
-    return spla.spsolve(sp.csc_matrix(H), g)
+            Dinv = np.linalg.pinv(Dd, hermitian=True)
+        BD = np.einsum("mpj,pjk->mpk", self.B.reshape(self.m, self.P, 6), Dinv).reshape(self.m, 6 * self.P)
+        return A - BD @ self.B.T, Dinv, BD
+
+    def solve(self, g: np.ndarray, damp: np.ndarray | None = None) -> np.ndarray:
+        """``(H + diag(damp))^-1 g`` by the Schur complement on the camera block (Triggs et
+        al. 2000, sec. 6.1): the board poses are eliminated block by block, then one
+        (m, m) system is solved."""
+        S, Dinv, BD = self._parts(damp)
+        gs = g * self.s
+        gA, gD = gs[:self.m], gs[self.m:]
+        try:
+            xA = np.linalg.solve(S, gA - BD @ gD)
+        except np.linalg.LinAlgError:
+            xA = np.linalg.lstsq(S, gA - BD @ gD, rcond=None)[0]
+        xD = np.einsum("pjk,pk->pj", Dinv, (gD - self.B.T @ xA).reshape(-1, 6)).ravel()
+        return np.concatenate([xA, xD]) * self.s
+
+    def inverse(self, scale: float) -> "Covariance":
+        """``scale * H^-1`` in block form (the pseudo-inverse of the camera block's Schur
+        complement where that is singular)."""
+        S, Dinv, BD = self._parts(None)
+        Sinv = np.linalg.pinv(0.5 * (S + S.T), hermitian=True)
+        sA, sD = self.s[:self.m], self.s[self.m:]
+        sDp = sD.reshape(self.P, 6)
+        return Covariance(self.m, scale * (sA[:, None] * Sinv * sA[None, :]),
+                          scale * (sDp[:, :, None] * Dinv * sDp[:, None, :]),
+                          BD / sA[:, None] * sD[None, :])
 
 
-def _lm(L, x, views, obj_pts, mask, huber_px, max_iter, tol):
+@dataclass
+class Covariance:
+    """Covariance of every unknown, ``sigma^2 H^-1``, kept in the block form of the Schur
+    complement (``H`` split at ``m``: cameras, then board poses):
+    ``cov_AA = cams``, ``cov_AD = -cams BD``, ``cov_DD = blockdiag(poses) + BD^T cams BD``,
+    with ``cams`` (m, m), ``poses`` (P, 6, 6) and ``BD = B D^-1`` (m, 6P)."""
+
+    m: int
+    cams: np.ndarray
+    poses: np.ndarray
+    BD: np.ndarray
+
+    def quadratic(self, Jq: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """``(k, 2, 2)``: ``J C J^T`` for ``Jq (k, 2, len(cols))``, the derivatives of k
+        image points with respect to the unknowns at columns ``cols``.  With
+        ``J = [J_A J_D]`` this is ``U cams U^T + J_D blockdiag(poses) J_D^T``, where
+        ``U = J_A - J_D BD^T``: never the full ``(n, n)`` covariance."""
+        k = len(Jq)
+        cols = np.asarray(cols)
+        inA = cols < self.m
+        JA = np.zeros((k, 2, self.m))
+        JA[:, :, cols[inA]] = Jq[:, :, inA]
+        P = self.poses.shape[0]
+        JD = np.zeros((k, 2, 6 * P))
+        JD[:, :, cols[~inA] - self.m] = Jq[:, :, ~inA]
+        U = JA.reshape(2 * k, self.m) - JD.reshape(2 * k, -1) @ self.BD.T
+        UC = (U @ self.cams).reshape(k, 2, self.m)
+        U = U.reshape(k, 2, self.m)
+        JD4 = JD.reshape(k, 2, P, 6)
+        T = np.einsum("nipa,pab->nipb", JD4, self.poses)
+        return np.einsum("nik,njk->nij", UC, U) + np.einsum("nipb,njpb->nij", T, JD4)
+
+
+def _lm(L, x, views, obj_pts, mask, huber_px, max_iter, tol, pattern):
     lam = 1e-3
-    r, J = _evaluate(L, x, views, obj_pts, True)
+    m = L.n - 6 * len(L.poses)  # cameras' unknowns first, then the board poses'
+    r, J = _evaluate(L, x, views, obj_pts, True, pattern)
     w, cost = _huber_weights(r * mask, huber_px)
     w = w * mask
     it = 0
     for it in range(1, max_iter + 1):
         Jw = sp.diags(w) @ J
-        H = (J.T @ Jw).toarray()
+        N = _Normal(J.T @ Jw, m)
         g = J.T @ (w * r)
-        D = np.maximum(np.diag(H), 1e-9 * max(np.diag(H).max(), 1.0))
+        D = np.maximum(N.diag, 1e-9 * max(N.diag.max(), 1.0))
         improved = False
         for _ in range(12):
-            dx = _solve(H + lam * np.diag(D), -g)
+            dx = N.solve(-g, lam * D)
             xn = x + dx
             rn, _ = _evaluate(L, xn, views, obj_pts, False)
             _, cn = _huber_weights(rn * mask, huber_px)
@@ -192,7 +286,7 @@ def _lm(L, x, views, obj_pts, mask, huber_px, max_iter, tol):
         rel = (cost - cn) / max(cost, 1e-300)
         x = xn
         lam = max(lam / 3.0, 1e-9)
-        r, J = _evaluate(L, x, views, obj_pts, True)
+        r, J = _evaluate(L, x, views, obj_pts, True, pattern)
         w, cost = _huber_weights(r * mask, huber_px)
         w = w * mask
         if rel < tol or np.max(np.abs(dx)) < 1e-12:
@@ -220,7 +314,8 @@ def bundle_adjust(views: list[tuple[int, int, np.ndarray, np.ndarray]], obj_pts:
     x = _pack(L, K0, dist0, rv, tv, prv, ptv)
     n_obs = sum(len(v[2]) for v in views)
     mask = np.ones(2 * n_obs)
-    x, r, J, w, it1 = _lm(L, x, views, obj_pts, mask, huber_px, max_iter, tol)
+    pattern = _pattern(L, views)
+    x, r, J, w, it1 = _lm(L, x, views, obj_pts, mask, huber_px, max_iter, tol, pattern)
     e = np.sqrt(r[0::2] ** 2 + r[1::2] ** 2)
     sigma_rob = 1.4826 * np.median(e) / np.sqrt(np.log(4.0))  # median of a 2-D Rayleigh
     limit = max(outlier_px, outlier_sigmas * sigma_rob)
@@ -240,12 +335,12 @@ def bundle_adjust(views: list[tuple[int, int, np.ndarray, np.ndarray]], obj_pts:
     it2 = 0
     if not inlier.all():
         mask = np.repeat(inlier.astype(np.float64), 2)
-        x, r, J, w, it2 = _lm(L, x, views, obj_pts, mask, huber_px, max_iter, tol)
+        x, r, J, w, it2 = _lm(L, x, views, obj_pts, mask, huber_px, max_iter, tol, pattern)
     # Covariance at the optimum: sigma^2 (J^T W J)^-1 (Gauss-Newton approximation).
-    H = (J.T @ (sp.diags(w) @ J)).toarray()
+    N = _Normal(J.T @ (sp.diags(w) @ J), L.n - 6 * len(L.poses))
     dof = max(int(mask.sum()) - L.n, 1)
     sigma2 = float(np.sum(w * r * r) / dof)
-    cov = sigma2 * np.linalg.pinv(H, hermitian=True)
+    cov = N.inverse(sigma2)
 
     obs_cam = np.concatenate([np.full(len(v[2]), v[0]) for v in views])
     obs_pose = np.concatenate([np.full(len(v[2]), v[1]) for v in views])
@@ -262,11 +357,11 @@ def bundle_adjust(views: list[tuple[int, int, np.ndarray, np.ndarray]], obj_pts:
         rms[c] = float(np.sqrt(np.mean(np.sum(res2[sel] ** 2, axis=1)))) if sel.any() else float("nan")
         ci = np.zeros((N_INTR, N_INTR))
         k = L.intr0[c]
-        ci[np.ix_(fidx, fidx)] = cov[k:k + L.nf, k:k + L.nf]
+        ci[np.ix_(fidx, fidx)] = cov.cams[k:k + L.nf, k:k + L.nf]
         cov_i[c] = ci
         if c in L.extr0:
             k = L.extr0[c]
-            cov_e[c] = cov[k:k + 6, k:k + 6]
+            cov_e[c] = cov.cams[k:k + 6, k:k + 6]
         else:
             cov_e[c] = np.zeros((6, 6))
     board = {p: (rotmat(x[L.pose0[p]:L.pose0[p] + 3]), x[L.pose0[p] + 3:L.pose0[p] + 6].copy()) for p in poses}

@@ -172,9 +172,11 @@ def detect(img: np.ndarray, spec: BoardSpec, *, min_corners: int = 8, subpix_hal
 #: Largest cornerSubPix half window as a fraction of the clear distance from a corner to
 #: the nearest other edge (the next corner on a chessboard, a marker's border on a
 #: ChArUco board): gradients of any edge not through the corner bias the estimate.  On
-#: the synthetic rig's 40/30 mm ChArUco board a window reaching the markers gave 0.47 px
-#: RMS corner error (max 2.9 px) against the truth, 0.6 x the clear margin 0.19 px.
-SUBPIX_REACH = 0.6
+#: the synthetic rig's ChArUco board a window reaching the markers gave 0.47 px RMS
+#: corner error (max 2.9 px) against the truth; with each corner's window sized from its
+#: own spacing, 0.6 of the clear margin gave 0.064 px (std per axis, noise-free renders),
+#: 0.75 gave 0.054 px.
+SUBPIX_REACH = 0.75
 
 
 def subpix_half_window(spec: "BoardSpec", spacing_px: float, half_window: int) -> int:
@@ -187,17 +189,31 @@ def subpix_half_window(spec: "BoardSpec", spacing_px: float, half_window: int) -
     return int(max(2, min(half_window, np.floor(0.4 * spacing_px))))
 
 
-def _subpix(grey: np.ndarray, corners: np.ndarray, hw: int) -> np.ndarray:
+def _subpix(grey: np.ndarray, corners: np.ndarray, hw) -> np.ndarray:
+    """cornerSubPix of every corner with its own half window ``hw`` (int, or ``(n,)``),
+    one OpenCV call per distinct window size."""
     c = corners.astype(np.float32).reshape(-1, 1, 2).copy()
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
-    cv2.cornerSubPix(grey, c, (hw, hw), (-1, -1), crit)
+    hw = np.broadcast_to(np.asarray(hw, dtype=np.int64), (len(c),))
+    for w in np.unique(hw):
+        sel = np.flatnonzero(hw == w)
+        part = np.ascontiguousarray(c[sel])
+        cv2.cornerSubPix(grey, part, (int(w), int(w)), (-1, -1), crit)
+        c[sel] = part
     return c.reshape(-1, 2).astype(np.float64)
 
 
 def _min_spacing(corners: np.ndarray) -> float:
+    return float(np.min(_local_spacing(corners))) if len(corners) > 1 else 10.0
+
+
+def _local_spacing(corners: np.ndarray) -> np.ndarray:
+    """``(n,)`` distance (px) from each corner to its nearest other corner."""
+    if len(corners) < 2:
+        return np.full(len(corners), 10.0)
     d = np.linalg.norm(corners[:, None, :] - corners[None, :, :], axis=2)
     d[np.arange(len(d)), np.arange(len(d))] = np.inf
-    return float(np.min(d)) if len(d) > 1 else 10.0
+    return d.min(axis=1)
 
 
 def _detect_chessboard(grey, spec, half_window, homography_tol) -> Detection:
@@ -227,7 +243,10 @@ def _detect_charuco(grey, spec, min_corners, half_window, homography_tol, marker
     ids = ci.ravel().astype(np.int32)
     c = cc.reshape(-1, 2).astype(np.float64)
     if len(c) >= 2:
-        c = _subpix(grey, c, subpix_half_window(spec, _min_spacing(c), half_window))
+        # each corner's window from its own spacing: on a tilted board the far side's
+        # squares are smaller than the near side's
+        hw = [subpix_half_window(spec, s, half_window) for s in _local_spacing(c)]
+        c = _subpix(grey, c, hw)
     marker_obj = marker_img = None
     if mi is not None and len(mi):
         objs = board.getObjPoints()

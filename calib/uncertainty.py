@@ -69,7 +69,8 @@ def projection_uncertainty_frames(ba, c: int, size: tuple[int, int], depth_mm: f
     board pose's frame with the solution, mapped back with the perturbed poses and
     averaged, ``p' = mean_i T_i'(T_i^-1 p)``, then projected by the perturbed camera; the
     full covariance ``sigma^2 (J^T W J)^-1`` of the camera's intrinsics, its extrinsics and
-    every board pose is propagated through this.  A shift of the principal point that a
+    every board pose is propagated through this (from its block form,
+    :class:`calib.bundle.Covariance`).  A shift of the principal point that a
     small rotation of the camera compensates therefore does not count as uncertainty
     (the intrinsics-only marginal, :func:`projection_uncertainty`, does count it)."""
     L = ba.layout
@@ -105,7 +106,7 @@ def projection_uncertainty_frames(ba, c: int, size: tuple[int, int], depth_mm: f
         blocks.append(np.concatenate([np.einsum("nik,nkj->nij", dq_dp, dRb), dq_dp / N], axis=2))
     idx = np.concatenate(cols)
     Jq = np.concatenate(blocks, axis=2)                  # (n, 2, m)
-    C = np.einsum("nik,kl,njl->nij", Jq, ba.cov[np.ix_(idx, idx)], Jq)
+    C = ba.cov.quadratic(Jq, idx)                        # J cov J^T per grid point
     a, bb, dd = C[:, 0, 0], C[:, 0, 1], C[:, 1, 1]
     lam = 0.5 * (a + dd) + np.sqrt(np.maximum(0.25 * (a - dd) ** 2 + bb * bb, 0.0))
     return np.sqrt(np.maximum(lam, 0.0)).reshape(gy, gx)

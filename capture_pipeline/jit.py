@@ -17,7 +17,9 @@ numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
 
 def njit(*args, **kwargs):
-    """``numba.njit`` with numpy's error model: a float division by zero gives inf/NaN
-    (as the numpy code the kernels replace) instead of a checked branch that raises."""
+    """``numba.njit`` with numpy's error model (a float division by zero gives inf/NaN, as
+    the numpy code the kernels replace, instead of a checked branch that raises) and
+    without the GIL (the texture stage's reader threads decode while kernels run)."""
     kwargs.setdefault("error_model", "numpy")
+    kwargs.setdefault("nogil", True)
     return numba.njit(*args, **kwargs)

@@ -72,7 +72,7 @@ class Config:
     band_level: int = field_doc(2, "Gaussian-pyramid level splitting low from high band "
                                    "(0: no split, plain weighted average of all views)")
     detail_views: int = field_doc(4, "views blended for the high band (the best by weight); "
-                                     "4 keeps the texel std of a static head within 1.05x "
+                                     "4 keeps the texel std of a static head within 1.08x "
                                      "of a plain average of all views (2: 1.32x)")
     detail_power: float = field_doc(1.0, "the high-band views are blended with weight^this")
     detail_min_ratio: float = field_doc(
@@ -340,9 +340,11 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
         lows = (np.stack([lw if lw is not None else np.zeros_like(next(x for x in views.lows if x is not None))
                           for lw in views.lows]) if L > 0 and any(x is not None for x in views.lows)
                 else np.zeros((V, 1, 1, 3), np.float32))
+        t1 = time.perf_counter()
         compose(lay.inside, low_d, cover_d.reshape(G, G), topi, pxd.reshape(V, G, G, 2),
                 wd.reshape(V, G, G), stack, views.lut, lows, colour, L, cfg.cubic,
                 cfg.detail_power, planes, cfg.detail_min_ratio)
+        timings["compose"] = time.perf_counter() - t1  # (part of sampling)
         copy_gutter(lay.gut_texel, lay.gut_src, R, planes)
         timings["sampling"] += time.perf_counter() - t0
     finally:

@@ -67,17 +67,13 @@ def test_geometry_matches_ground_truth(calibrated, data):
     assert max(s["fx_rel"], s["fy_rel"]) <= TH.CALIB_SYNTH_FOCAL_REL_MAX, (s, worst)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "the simulator's session (fixtures/calib_session.py: 40 poses, boards always near the rig "
-    "centre, 7-22 views per camera, image corners never covered) does not determine the long "
-    "lenses' principal points to better than 0.9-2.6 px (1 sigma, the BA covariance; the "
-    "errors agree with it, test_errors_agree_with_reported_uncertainty), which a camera "
-    "rotation of ~0.03-0.14 deg compensates, and leaves the distortion extrapolated at the "
-    "corners; mrcal on the same detections errs as much (bench/results/calib.json)"))
 def test_orientation_and_distortion_match_ground_truth(calibrated, data):
     """Orientations within 0.02 deg of GT after the rigid gauge alignment, and the
     estimated distortion displacing no pixel of the image by 0.2 px or more against the
-    true one (issue 4)."""
+    true one (issue 4).  Both need a session that covers every camera's whole image in
+    many tilted views (fixtures/calib_session.py): with these long lenses a principal
+    point error is undone by a camera rotation of the same angle, and only views over
+    the image's edges and corners tell them apart."""
     _, errs, s, worst = _errors(calibrated, data)
     assert s["angle_deg"] <= TH.CALIB_SYNTH_ANGLE_MAX_DEG, (s, worst)
     assert s["distortion_px_max"] < TH.CALIB_SYNTH_DISTORTION_MAX_PX, (s, worst)
@@ -138,11 +134,18 @@ def test_report_has_every_figure_and_flag(calibrated):
 # ---------------------------------------------------------------- bad sessions
 
 def _subset(data, tmp_path, cams=("cam00", "cam01", "cam02")):
-    """A session of three neighbouring cameras copied from the synthetic one."""
+    """A session of three neighbouring cameras copied from the synthetic one, with only
+    the shared board poses (the simulator's first N_SHARED, which several cameras see;
+    the close coverage poses after them would only make these tests slower)."""
+    from fixtures.calib_session import N_SHARED
+
     out = tmp_path / "s"
-    for sub in ("charuco", "colorchecker"):
-        for c in cams:
-            shutil.copytree(data / "session" / sub / c, out / sub / c)
+    for c in cams:
+        shutil.copytree(data / "session" / "colorchecker" / c, out / "colorchecker" / c)
+        (out / "charuco" / c).mkdir(parents=True)
+        for f in sorted((data / "session" / "charuco" / c).iterdir()):
+            if int(f.stem) < N_SHARED:
+                shutil.copy(f, out / "charuco" / c / f.name)
     s = json.loads((data / "session" / "session.json").read_text())
     s["cameras"] = list(cams)
     (out / "session.json").write_text(json.dumps(s))
@@ -162,13 +165,14 @@ def test_wrong_dictionary_names_cameras_and_cause(data, tmp_path):
 
 
 def test_wrong_square_size_names_cameras_and_cause(data, tmp_path):
-    """square_mm 45 instead of 40 (markers 30 mm): the markers sit where a 40 mm board
+    """square_mm 34 instead of 30 (markers 20 mm): the markers sit where a 30 mm board
     puts them, not where the spec says."""
     out, s = _subset(data, tmp_path)
-    s["board"]["square_mm"] = 45.0
+    assert s["board"]["square_mm"] == 30.0 and s["board"]["marker_mm"] == 20.0
+    s["board"]["square_mm"] = 34.0
     (out / "session.json").write_text(json.dumps(s))
     with pytest.raises(InputError, match=r"cameras cam00, cam01, cam02: the board was not detected in any image; "
-                                         r"check the board spec .*square 45.0 mm.*marker corners disagree"):
+                                         r"check the board spec .*square 34.0 mm.*marker corners disagree"):
         run({"session": DirFolder(out)}, FAST)
 
 
