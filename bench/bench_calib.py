@@ -40,7 +40,7 @@ import numpy as np
 from bench.common import peak_rss_mib, write
 
 ROOT = Path(__file__).resolve().parents[1]
-SYNTH = dict(frames=1, scale=0.25, cameras=24, seed=0, texture_size=512)
+SYNTH = dict(frames=1, scale=0.25, cameras=24, seed=0, texture_size=512, calib_views=80)
 MRCAL_PY = "/usr/bin/python3"
 
 

@@ -308,13 +308,16 @@ def synth(out: Path, frames: int = typer.Option(60, help="frames to render"),
           specular: float = typer.Option(0.0, help="weak specular sheen strength (0 = off)"),
           vignetting: bool = typer.Option(False, "--vignetting", help="lens vignetting"),
           static: bool = typer.Option(False, "--static",
-                                      help="neutral face, no blinks, head still: frames differ by sensor noise only")):
+                                      help="neutral face, no blinks, head still: frames differ by sensor noise only"),
+          calib_views: int = typer.Option(0, "--calib-views",
+                                          help="board views per camera in the calibration session "
+                                               "(0: shared poses only; 80: what pins down the lens edges)")):
     """Render a synthetic LightStage capture, its calibration session and ground truth."""
     from fixtures.synth import synthesize  # noqa: PLC0415
 
     summary = synthesize(out, frames=frames, scale=scale, cameras=cameras, seed=seed, audio=audio,
                          texture_size=texture_size, specular=specular, vignetting=vignetting,
-                         static=static)
+                         static=static, calib_views=calib_views)
     _echo(json.dumps(summary, indent=2, default=str) if summary else str(out))
 
 

@@ -22,7 +22,7 @@ from capture_pipeline.errors import InputError
 from capture_pipeline.testing import DirFolder, run_stage
 
 #: Issue 4's synthetic rig: 24 cameras, 1/4 of the 4096x3000 sensor, one frame.
-SYNTH = dict(frames=1, scale=0.25, cameras=24, seed=0, texture_size=512)
+SYNTH = dict(frames=1, scale=0.25, cameras=24, seed=0, texture_size=512, calib_views=80)
 
 pytestmark = pytest.mark.slow
 
