@@ -162,24 +162,36 @@ def detect_session(folder, session: dict, config: Config):
     cams = session["cameras"]
     W, H = session["resolution"]
     dets, rejected, counts = {}, [], {}
+    jobs = []
     for ci, cam in enumerate(cams):
         files = _images_of(folder, "charuco", cam)
         counts[cam] = len(files)
         if not files:
             raise InputError(f"camera {cam}: never sees the board (no images under charuco/{cam}/ in {folder.location})")
         dets[ci] = {}
-        for pose, rel in sorted(files.items()):
-            img = _decode(folder, rel, cam)
-            if img.shape[1] != W or img.shape[0] != H:
-                raise InputError(f"camera {cam}: {rel} is {img.shape[1]}x{img.shape[0]}, session.json says {W}x{H}")
-            if img.ndim == 3:
-                img = np.ascontiguousarray(img[..., :3][..., ::-1])  # RGB -> BGR for OpenCV
-            d = detect(img, spec, min_corners=config.min_corners, subpix_half_window=config.subpix_half_window,
-                       homography_tol=config.homography_tol, marker_tol=config.marker_tol)
-            if d.ok:
-                dets[ci][pose] = (d.ids, d.corners)
-            else:
-                rejected.append((cam, pose, d.reason))
+        jobs += [(ci, cam, pose, rel) for pose, rel in sorted(files.items())]
+
+    def one(job):
+        ci, cam, pose, rel = job
+        img = _decode(folder, rel, cam)
+        if img.shape[1] != W or img.shape[0] != H:
+            raise InputError(f"camera {cam}: {rel} is {img.shape[1]}x{img.shape[0]}, session.json says {W}x{H}")
+        if img.ndim == 3:
+            img = np.ascontiguousarray(img[..., :3][..., ::-1])  # RGB -> BGR for OpenCV
+        return detect(img, spec, min_corners=config.min_corners, subpix_half_window=config.subpix_half_window,
+                      homography_tol=config.homography_tol, marker_tol=config.marker_tol)
+
+    # images on two threads (OpenCV releases the GIL); results and the first error are
+    # taken in the serial order, so they do not depend on the thread count
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        found = list(pool.map(one, jobs))
+    for (ci, cam, pose, rel), d in zip(jobs, found):
+        if d.ok:
+            dets[ci][pose] = (d.ids, d.corners)
+        else:
+            rejected.append((cam, pose, d.reason))
     empty = [cams[c] for c in dets if not dets[c]]
     if len(empty) == len(cams):
         reasons = sorted({r for _, _, r in rejected})
