@@ -353,12 +353,6 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
     return FrameTexture(planes, gm, view_count, weight_sum, dominant, cover_g, timings)
 
 
-def dense_rgba(ft: FrameTexture) -> np.ndarray:
-    """``(R, R, 4)`` float32 image (row 0 = top) of a frame texture; 0 outside islands +
-    gutter."""
-    return np.moveaxis(ft.planes, 0, 2)
-
-
 # ---------------------------------------------------------------- encoding
 
 #: Colour of unobserved island texels in previews (linear magenta).
@@ -521,7 +515,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     timings = []
     store = getattr(inputs["meshes"], "store", None)
     t0 = time.perf_counter()
-    tm, _ = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
+    tm, gm = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
     res.timing("texel_map", time.perf_counter() - t0)  # build, or read from the store
     P = min(cfg.preview_size, cfg.resolution)
     island = island_mask(tm, P) if cfg.write_preview else None
@@ -549,7 +543,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         fsum = small if fsum is None else fsum + small
         fsq = small ** 2 if fsq is None else fsq + small ** 2
         if f == qa:  # the QA frame's full-resolution measures, while it is in memory
-            _qa_frame(res, ft.planes, tm, ms, f)
+            _qa_frame(res, ft.planes, tm, _layout(tm, gm).inside.view(bool), ms, f)
         ft.timings["encode"] = time.perf_counter() - t0  # with previews, stats and QA
         timings.append({"frame": f, **{k: round(v, 4) for k, v in ft.timings.items()}})
     start = frames.start
@@ -566,19 +560,19 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     return res
 
 
-def _qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, ms: "MeshSequence", f: int) -> None:
+def _qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
+              ms: "MeshSequence", f: int) -> None:
     """Seam and interior steps (``qa/frame.json``) and the 100% crops
-    (``qa/crops/<name>.npy``, float16 linear RGB) of the QA frame, from its planes."""
+    (``qa/crops/<name>.npy``, float16 linear RGB) of the QA frame, from its planes;
+    ``inside (R, R)`` bool marks the islands' own texels (not the gutter)."""
     from capture_pipeline.seams import interior_step, seam_ratio
 
     R = tm.resolution
-    inside = np.zeros(R * R, dtype=bool)
-    inside[np.asarray(tm.texel)[np.asarray(tm.inside)]] = True
     owner = tm.scatter(np.where(tm.inside, tm.tri, -1), fill=-1)
     sr = seam_ratio(planes[:3], ms.faces, ms.face_uvs, ms.uvs, owner=owner,
                     vertices=ms.vertices(f), weight=planes[3], channels_first=True)
     del owner
-    full = inside.reshape(R, R) & (planes[3] > 0.999)
+    full = inside & (planes[3] > 0.999)
     # every row up to 2K, above that an estimate from every (R / 2048)-th row
     res.json("qa/frame.json", {"frame": f, "seam": sr, "interior_step": interior_step(
         planes[:3], full, channels_first=True, row_stride=max(1, R // 2048))})
