@@ -26,7 +26,9 @@ def seam_samples(faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray, resol
     moved ``inset`` texels into their own triangles.
 
     ``owner (R, R)`` optional triangle id per texel (-1 outside islands, e.g. a
-    :class:`~capture_pipeline.texel_map.TexelMap`'s ``tri`` scattered): where UV islands
+    :class:`~capture_pipeline.texel_map.TexelMap`'s ``tri`` scattered), or the
+    :class:`~capture_pipeline.texel_map.TexelMap` itself (looked up at the samples
+    only, no ``(R, R)`` image): where UV islands
     overlap (the ICT eyeballs' UVs lie under the face tile), the texture there shows
     the winning triangle, so pairs whose sample texel is owned by a triangle that shares
     no UV corner with the seam's own triangle are dropped.
@@ -92,9 +94,11 @@ def seam_samples(faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray, resol
         rep = per_edge
     fa, fb = np.repeat(fid[e1], rep), np.repeat(fid[e2], rep)
     if owner is not None:
-        owner = np.asarray(owner)
-        if owner.shape != (resolution, resolution):
-            raise ValueError(f"seam_samples: owner must be ({resolution}, {resolution}), got {owner.shape}")
+        if not hasattr(owner, "owner_at"):
+            owner = np.asarray(owner)
+        if _owner_size(owner) != resolution:
+            raise ValueError(f"seam_samples: owner must be ({resolution}, {resolution}), got "
+                             f"{getattr(owner, 'shape', _owner_size(owner))}")
         ok = _owned(ua, fa, owner, face_uvs) & _owned(ub, fb, owner, face_uvs)
         ua, ub, fa, fb = ua[ok], ub[ok], fa[ok], fb[ok]
     if return_faces:
@@ -102,12 +106,17 @@ def seam_samples(faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray, resol
     return ua, ub
 
 
-def _owned(u: np.ndarray, f: np.ndarray, owner: np.ndarray, face_uvs: np.ndarray) -> np.ndarray:
+def _owner_size(owner) -> int:
+    return int(owner.resolution) if hasattr(owner, "owner_at") else int(owner.shape[0])
+
+
+def _owned(u: np.ndarray, f: np.ndarray, owner, face_uvs: np.ndarray) -> np.ndarray:
     """True where the texel nearest to UV ``u`` belongs to triangle ``f`` or to a triangle
     sharing a UV corner with it (same island, not an overlapping one)."""
-    R = owner.shape[0]
+    R = _owner_size(owner)
     px = np.clip(np.rint(uv_to_pixel(u, R, R)).astype(np.int64), 0, R - 1)
-    own = owner[px[:, 1], px[:, 0]]
+    own = (owner.owner_at(px[:, 1], px[:, 0]) if hasattr(owner, "owner_at")
+           else owner[px[:, 1], px[:, 0]])
     mine = face_uvs[f]
     theirs = face_uvs[np.maximum(own, 0)]
     return (own >= 0) & (mine[:, :, None] == theirs[:, None, :]).any(axis=(1, 2))
@@ -231,7 +240,7 @@ def masked_ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray, data_range: floa
 
 
 def seam_ratio(texture: np.ndarray, faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray,
-               owner: np.ndarray | None = None, vertices: np.ndarray | None = None,
+               owner=None, vertices: np.ndarray | None = None,
                weight: np.ndarray | None = None, per_edge: int = 4,
                channels_first: bool = False) -> dict:
     """Seam visibility of a texture ``(R, R, C)`` (row 0 at the top; planes ``(C, R, R)``
@@ -253,6 +262,9 @@ def seam_ratio(texture: np.ndarray, faces: np.ndarray, face_uvs: np.ndarray, uvs
     a0, b0, fa, fb = seam_samples(faces, face_uvs, uvs, R, inset=0.5, **kw)
     a1, b1, _, _ = seam_samples(faces, face_uvs, uvs, R, inset=1.5, **kw)
     if owner is not None:
+        if _owner_size(owner) != R:
+            raise ValueError(f"seam_ratio: owner must be ({R}, {R}), got "
+                             f"{getattr(owner, 'shape', _owner_size(owner))}")
         fu = np.asarray(face_uvs, np.int64)
         keep = (_owned(a0, fa, owner, fu) & _owned(b0, fb, owner, fu)
                 & _owned(a1, fa, owner, fu) & _owned(b1, fb, owner, fu))

@@ -57,6 +57,17 @@ class TexelMap:
         """Image-array row and column of every listed texel."""
         return np.divmod(self.texel, self.resolution)
 
+    def owner_at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """Triangle of the inside texel at each ``(rows, cols)`` (-1 for gutter and
+        unlisted texels): what ``scatter(where(inside, tri, -1), fill=-1)[rows, cols]``
+        gives, by binary search in the sorted ``texel`` list instead of an ``(R, R)`` image."""
+        flat = np.asarray(rows, np.int64) * self.resolution + np.asarray(cols, np.int64)
+        if self.n == 0:
+            return np.full(flat.shape, -1, np.int64)
+        k = np.minimum(np.searchsorted(self.texel, flat), self.n - 1)
+        hit = (np.asarray(self.texel[k]) == flat) & np.asarray(self.inside[k])
+        return np.where(hit, np.asarray(self.tri[k], np.int64), -1)
+
     def scatter(self, values: np.ndarray, fill: float = 0.0, dtype=None) -> np.ndarray:
         """Compact per-texel values ``(N, ...)`` -> dense ``(R, R, ...)`` image."""
         values = np.asarray(values)

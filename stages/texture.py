@@ -38,14 +38,14 @@ import numpy as np
 from capture_pipeline.blend import fill_nearest, lowpass_pyramid
 from capture_pipeline import progress
 from capture_pipeline.errors import ConfigError, InputError
-from capture_pipeline.projection import RigCamera, parse_rig, vertex_normals
+from capture_pipeline.projection import RigCamera, parse_rig, project, vertex_normals
 from capture_pipeline.registry import register
 from capture_pipeline.stage import Chunked, Input, Raw, Result, Stage, field_doc
 from capture_pipeline.texel_map import TexelMap, get_texel_map, stored_digest
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps
 
-VERSION = "7"  # 7: compiled kernels (numba): exact sub-pixel cubic taps, positions averaged over the corners a view sees; QA frame measured in its chunk
+VERSION = "8"  # 8: QA interior step from every (R / 1024)-th row above 1K (was R / 2048); 7: compiled kernels (numba)
 
 
 @dataclass(frozen=True)
@@ -168,11 +168,13 @@ class _Views:
     holds every image as read (uint8/uint16 codes or float32 linear; one allocation,
     filled in place) and ``lows[v]`` its linear Gaussian level ``level`` (None at level 0)."""
 
-    def __init__(self, cams: list[RigCamera], read, decode_table, level: int, workers: int = 2):
+    def __init__(self, cams: list[RigCamera], read, decode_table, level: int, workers: int = 2,
+                 rois: list | None = None):
         from concurrent.futures import ThreadPoolExecutor
         import threading
 
         self.cams, self.read, self.level = cams, read, level
+        self.rois = rois
         self.decode_table = decode_table
         self.lut = np.zeros(0, np.float32)  # set with the first image's dtype
         self.stack = None
@@ -223,15 +225,26 @@ class _Views:
                                  f"{self.stack.shape[1]} {self.stack.dtype}")
         self.stack[v] = img
         if self.level > 0:
+            H, W = img.shape[:2]
+            x0, y0, x1, y1 = self.rois[v] if self.rois is not None else (0, 0, W, H)
+            crop = img[y0:y1, x0:x1]
             if img.dtype == np.uint8:
                 # linear light in 16 bits (cv2.LUT 8U -> 16U; quantisation 8e-6) halves the
                 # bytes the pyramid reads; its first levels run on integers
-                lin16 = cv2.LUT(img, self._lut16())
-                low = lowpass_pyramid(lin16, self.level).astype(np.float32)
-                low *= np.float32(1.0 / 65535.0)
-                self.lows[v] = low
+                part = lowpass_pyramid(cv2.LUT(crop, self._lut16()), self.level).astype(np.float32)
+                part *= np.float32(1.0 / 65535.0)
             else:
-                self.lows[v] = lowpass_pyramid(np.ascontiguousarray(self.linear(img)), self.level)
+                part = lowpass_pyramid(np.ascontiguousarray(self.linear(crop)), self.level)
+            if (x0, y0, x1, y1) == (0, 0, W, H):
+                self.lows[v] = part
+            else:  # the level of the whole frame, computed (and valid) inside the ROI only
+                h, w = H, W
+                for _ in range(self.level):
+                    h, w = (h + 1) // 2, (w + 1) // 2
+                low = np.zeros((h, w, 3), np.float32)
+                r, c = y0 >> self.level, x0 >> self.level
+                low[r:r + part.shape[0], c:c + part.shape[1]] = part
+                self.lows[v] = low
         self.present[v] = True
 
     def _lut16(self) -> np.ndarray:
@@ -244,6 +257,32 @@ class _Views:
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+#: Full-resolution pixels around the mesh's projected bounding box where a frame's
+#: Gaussian level is computed: the pyramid's border rows (about 3 x 2^level pixels)
+#: and the gutter's extrapolated geometry stay well inside it.
+ROI_MARGIN_PX = 64
+
+
+def _roi(vertices: np.ndarray, cam: RigCamera, level: int) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: the part of the camera's frame the mesh can project to
+    (its vertices' bounding box, distortion included, plus :data:`ROI_MARGIN_PX`; the
+    whole frame when a vertex is behind the camera or far outside the view),
+    ``x0``/``y0`` on multiples of ``2**level`` so the level's pixels line up."""
+    W, H = cam.size
+    xy, z = project(np.asarray(vertices, np.float64), cam)
+    if not (np.isfinite(xy).all() and (z > 0).all()):
+        return 0, 0, W, H  # part of the mesh far outside the view or behind it: no box
+    lo = np.floor(xy.min(axis=0)) - ROI_MARGIN_PX
+    hi = np.ceil(xy.max(axis=0)) + ROI_MARGIN_PX
+    a = 1 << level
+    x0 = int(min(max(lo[0], 0), W)) // a * a
+    y0 = int(min(max(lo[1], 0), H)) // a * a
+    x1, y1 = int(min(max(hi[0], 0), W)), int(min(max(hi[1], 0), H))
+    if x1 - x0 < a or y1 - y0 < a:
+        return 0, 0, W, H
+    return x0, y0, x1, y1
 
 
 def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
@@ -268,7 +307,7 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
     lay = _layout(tm, gm)
     timings["texel_map"] = time.perf_counter() - t0
     L = cfg.band_level
-    views = _Views(cams, read, decode_table, L)
+    views = _Views(cams, read, decode_table, L, rois=[_roi(vertices, c, L) for c in cams])
     try:
         t0 = time.perf_counter()
         G = gm.resolution
@@ -367,10 +406,20 @@ def downsample(planes: np.ndarray, size: int) -> np.ndarray:
                     axis=2)
 
 
-def island_mask(tm: TexelMap, size: int, inside_only: bool = False) -> np.ndarray:
+def island_mask(tm: TexelMap, size: int, inside_only: bool = False,
+                layout: "_Layout | None" = None) -> np.ndarray:
     """``(size, size)`` bool: pixels of a ``size`` grid that are mostly island (and, unless
-    ``inside_only``, gutter) texels."""
+    ``inside_only``, gutter) texels.  With the map's ``layout`` and ``size`` dividing the
+    resolution: block counts of its dense mask (the same answer as the area average)."""
     R = tm.resolution
+    if layout is not None and R % size == 0:
+        m = layout.inside
+        if not inside_only:
+            m = m.copy()
+            m.reshape(-1)[layout.gut_texel] = 1
+        k = R // size
+        counts = m.reshape(R, size, k).sum(axis=2, dtype=np.int32).reshape(size, k, size).sum(axis=1)
+        return counts * 2 > k * k
     dense = np.zeros(R * R, dtype=np.float32)
     dense[np.asarray(tm.texel)] = np.asarray(tm.inside, np.float32) if inside_only else 1.0
     if size == R:
@@ -501,6 +550,8 @@ def _n_frames(inputs, cfg: Config) -> int:
 def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     """Texture one chunk; ``chunk`` counts from the range's first frame (the runner
     chunks ``0.._n_frames``), members are named by capture frame number."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from capture_pipeline.frames import FrameReader
 
     a, _ = frame_range(inputs, cfg)
@@ -511,41 +562,23 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     res = Result(schema="texture")
     S = min(cfg.stats_size, cfg.resolution)
     stats, doms = [], []
-    fsum = fsq = None
+    sums: list = [None, None]
     timings = []
     store = getattr(inputs["meshes"], "store", None)
     t0 = time.perf_counter()
     tm, gm = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
     res.timing("texel_map", time.perf_counter() - t0)  # build, or read from the store
     P = min(cfg.preview_size, cfg.resolution)
-    island = island_mask(tm, P) if cfg.write_preview else None
+    island = island_mask(tm, P, layout=_layout(tm, gm)) if cfg.write_preview else None
     first, last = frame_range(inputs, cfg)
     qa = min(max(cfg.qa_frame, first), last - 1)
-    for f in progress.track(frames, f"texture frames {frames.start}-{frames.stop - 1}"):
-        avail = [c for c in cams if reader.available(c.id, f)]
-        if not avail:
-            raise InputError(f"frame {f}: no camera has this frame")
-        ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail,
-                           lambda cid, f=f: reader.read_raw(cid, f, bgr=True), cfg, store,
-                           decode_table=reader.decode_table, bgr=True)
-        t0 = time.perf_counter()
-        if cfg.write_exr:
-            res.file(f"textures/{f:06d}.exr", encode_exr(ft.planes), media_type="image/x-exr")
-        if cfg.write_preview:
-            res.file(f"previews/{f:06d}.png", preview_png(downsample(ft.planes, P), island),
-                     media_type="image/png")
-        st, dom = _grid_stats(ft, S)
-        # dominant ids index the chunk's available cameras; remap to the rig camera order
-        remap = np.array([cams.index(c) for c in avail] + [-1], dtype=np.int8)
-        doms.append(remap[dom.astype(np.int64)])
-        stats.append(st)
-        small = downsample(ft.planes[:3], S).astype(np.float64)
-        fsum = small if fsum is None else fsum + small
-        fsq = small ** 2 if fsq is None else fsq + small ** 2
-        if f == qa:  # the QA frame's full-resolution measures, while it is in memory
-            _qa_frame(res, ft.planes, tm, _layout(tm, gm).inside.view(bool), ms, f)
-        ft.timings["encode"] = time.perf_counter() - t0  # with previews, stats and QA
-        timings.append({"frame": f, **{k: round(v, 4) for k, v in ft.timings.items()}})
+    encoder = ThreadPoolExecutor(max_workers=1)
+    try:
+        _texture_frames(res, frames, reader, cams, ms, cfg, store, tm, gm, island, P, S, qa,
+                        encoder, stats, doms, timings, sums)
+    finally:
+        encoder.shutdown(wait=True)
+    fsum, fsq = sums
     start = frames.start
     res.array(f"stats/{start:06d}.npy", np.stack(stats), units="views, weight, coverage")
     res.array(f"dominant/{start:06d}.npy", np.stack(doms), units="camera index")
@@ -560,6 +593,43 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     return res
 
 
+def _texture_frames(res: Result, frames: range, reader, cams, ms: "MeshSequence", cfg: Config,
+                    store, tm: TexelMap, gm: TexelMap, island, P: int, S: int, qa: int, encoder,
+                    stats: list, doms: list, timings: list, sums: list) -> None:
+    """The chunk's frames, one after the other: texture, EXR (on ``encoder``), preview,
+    stats, flicker sums (``sums = [sum, sum of squares]``) and the QA frame's measures."""
+    for f in progress.track(frames, f"texture frames {frames.start}-{frames.stop - 1}"):
+        avail = [c for c in cams if reader.available(c.id, f)]
+        if not avail:
+            raise InputError(f"frame {f}: no camera has this frame")
+        ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail,
+                           lambda cid, f=f: reader.read_raw(cid, f, bgr=True), cfg, store,
+                           decode_table=reader.decode_table, bgr=True)
+        t0 = time.perf_counter()
+        # the EXR is compressed on OpenEXR's threads (without the GIL) while this thread
+        # makes the preview, the stats and the QA measures from the same planes
+        exr = encoder.submit(encode_exr, ft.planes) if cfg.write_exr else None
+        png = preview_png(downsample(ft.planes, P), island) if cfg.write_preview else None
+        st, dom = _grid_stats(ft, S)
+        # dominant ids index the chunk's available cameras; remap to the rig camera order
+        remap = np.array([cams.index(c) for c in avail] + [-1], dtype=np.int8)
+        doms.append(remap[dom.astype(np.int64)])
+        stats.append(st)
+        small = downsample(ft.planes[:3], S).astype(np.float64)
+        sums[0] = small if sums[0] is None else sums[0] + small
+        sums[1] = small ** 2 if sums[1] is None else sums[1] + small ** 2
+        if f == qa:  # the QA frame's full-resolution measures, while it is in memory
+            _qa_frame(res, ft.planes, tm, _layout(tm, gm).inside.view(bool), ms, f)
+        if exr is not None:
+            res.file(f"textures/{f:06d}.exr", exr.result(), media_type="image/x-exr")
+        if png is not None:
+            res.file(f"previews/{f:06d}.png", png, media_type="image/png")
+        ft_timings = ft.timings
+        del ft
+        ft_timings["encode"] = time.perf_counter() - t0  # with previews, stats and QA
+        timings.append({"frame": f, **{k: round(v, 4) for k, v in ft_timings.items()}})
+
+
 def _qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
               ms: "MeshSequence", f: int) -> None:
     """Seam and interior steps (``qa/frame.json``) and the 100% crops
@@ -568,14 +638,14 @@ def _qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
     from capture_pipeline.seams import interior_step, seam_ratio
 
     R = tm.resolution
-    owner = tm.scatter(np.where(tm.inside, tm.tri, -1), fill=-1)
-    sr = seam_ratio(planes[:3], ms.faces, ms.face_uvs, ms.uvs, owner=owner,
+    sr = seam_ratio(planes[:3], ms.faces, ms.face_uvs, ms.uvs, owner=tm,
                     vertices=ms.vertices(f), weight=planes[3], channels_first=True)
-    del owner
+    # every row up to 1K, above that an estimate from every (R / 1024)-th row and the
+    # row below it (8 M texel pairs at 8K)
+    stride = max(1, R // 1024)
     full = inside & (planes[3] > 0.999)
-    # every row up to 2K, above that an estimate from every (R / 2048)-th row
     res.json("qa/frame.json", {"frame": f, "seam": sr, "interior_step": interior_step(
-        planes[:3], full, channels_first=True, row_stride=max(1, R // 2048))})
+        planes[:3], full, channels_first=True, row_stride=stride)})
     for name, (u, v) in CROPS.items():
         res.array(f"qa/crops/{name}.npy", _crop(planes, u, v, 256).astype(np.float16),
                   units="linear RGB")
@@ -591,7 +661,7 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
     first, last = frame_range(inputs, cfg)
     qa = min(max(cfg.qa_frame, first), last - 1)
     store = getattr(inputs["meshes"], "store", None)
-    tm, _ = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
+    tm, gm = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
     stored = stored_digest(store, tm.digest)
     if stored is not None:  # keep the shared texel map alive (GC) and visible in provenance
         res.ref("texel_map.npz", *stored)
@@ -617,7 +687,7 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
             if inputs.get("gt_textures") is not None and f"textures/{qa:06d}.exr" in c.members():
                 exr = c.bytes(f"textures/{qa:06d}.exr")
     S = qa_stats.shape[0]
-    isl_s = island_mask(tm, S, inside_only=True)
+    isl_s = island_mask(tm, S, inside_only=True, layout=_layout(tm, gm))
     vc, cov = qa_stats[:, :, 0], qa_stats[:, :, 2]
     res.metric("observed_fraction", float((vc[isl_s] > 0).mean()), threshold=TEXTURE_MIN_OBSERVED,
                compare=">=", label="island texels seen by at least one camera (QA frame)",

@@ -109,3 +109,29 @@ def test_texture_frame_on_an_independent_render():
     assert rms < 0.01, rms
     unseen = ft.geo.scatter((ft.view_count == 0) & ft.geo.inside, fill=False)
     assert unseen.any() and (ft.planes[3][unseen] == 0).all()
+
+
+@pytest.mark.slow
+def test_frame_level_inside_the_mesh_box_gives_the_whole_frame_bytes(monkeypatch):
+    """The frames' Gaussian level is computed only inside the box the mesh projects to
+    (stages.texture._roi, plus a margin): the texture is byte for byte the one computed
+    from the whole frames (8-bit sRGB frames, as a capture stores them), and the boxes
+    are smaller than the frames."""
+    import stages.texture as tex
+    from capture_pipeline.exchange.images import to_srgb8
+    from capture_pipeline.frames import decode_table
+    from tests.capture_pipeline.texture_scene import make_scene, render
+
+    sc = make_scene(n_cams=4, image_scale=0.125, tex_size=512)
+    imgs = {c.id: to_srgb8(render(sc, c)) for c in sc.cams}
+    cfg = tex.Config(resolution=512, geometry_resolution=256)
+    run = lambda: tex.texture_frame(sc.vertices, sc.faces, sc.uvs, sc.face_uvs, sc.cams, imgs.get,
+                                    cfg, decode_table=lambda dt: decode_table(dt, "srgb"))
+    boxes = [tex._roi(sc.vertices, c, cfg.band_level) for c in sc.cams]
+    assert all((x1 - x0) * (y1 - y0) < 0.9 * c.size[0] * c.size[1]
+               for (x0, y0, x1, y1), c in zip(boxes, sc.cams))
+    assert all(x0 % 4 == 0 and y0 % 4 == 0 for x0, y0, _, _ in boxes)
+    a = run().planes
+    monkeypatch.setattr(tex, "_roi", lambda v, cam, level: (0, 0) + tuple(cam.size))
+    b = run().planes
+    assert np.array_equal(a, b)

@@ -53,6 +53,20 @@ def test_continuous_texture_has_ratio_one_and_a_step_shows():
     assert r2["seam"] == pytest.approx(0.2, abs=r["seam"] + 0.005) and r2["ratio"] > 10
 
 
+def test_owner_as_texel_map_equals_the_owner_image():
+    """seam_ratio with ``owner=`` the texel map (looked up at the samples) gives the same
+    result as with the dense triangle-owner image, and keeps every pair of the strip
+    (no overlapping islands there)."""
+    V, F, uv, FU = _strip()
+    tm, tex = _texture(V, F, uv, FU, 256, lambda P: np.stack([P[:, 0] / 20, P[:, 1] / 10, 0.5 + 0 * P[:, 0]], 1))
+    dense = tm.scatter(np.where(tm.inside, tm.tri, -1), fill=-1)
+    a = seam_ratio(tex, F, FU, uv, per_edge=16, owner=dense)
+    b = seam_ratio(tex, F, FU, uv, per_edge=16, owner=tm)
+    assert a == b and b["n"] == 16
+    with pytest.raises(ValueError, match="owner must be"):
+        seam_ratio(tex, F, FU, uv, per_edge=16, owner=build_texel_map(uv, FU, 128, gutter=4))
+
+
 def test_interior_step_of_a_ramp():
     """Known answer: a ramp rising 1/R per texel in x has mean 4-neighbour step 1/(2R)
     (half the pairs are horizontal, half vertical with step 0)."""

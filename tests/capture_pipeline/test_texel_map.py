@@ -64,6 +64,23 @@ def test_gutter_band_and_sources():
     assert build_texel_map(uvs, fu, R, gutter=0).inside.all()
 
 
+def test_owner_at_matches_the_scattered_triangle_image():
+    """owner_at (binary search in the texel list) gives, at every texel of the grid,
+    the triangle of an inside texel and -1 on gutter and background texels: the
+    ``scatter(where(inside, tri, -1))`` image it replaces in the seam QA."""
+    uvs, fu = _layout()
+    R = 64
+    tm = build_texel_map(uvs, fu, R, gutter=3)
+    dense = tm.scatter(np.where(tm.inside, tm.tri, -1), fill=-1)
+    r, c = np.divmod(np.arange(R * R), R)
+    got = tm.owner_at(r, c).reshape(R, R)
+    assert (got == dense).all()
+    assert (got == -1).any() and (got == 0).any() and (got >= 1).any()
+    empty = TexelMap(R, 0, np.zeros(0, np.int32), np.zeros(0, np.int32), np.zeros((0, 2), np.float32),
+                     np.zeros(0, bool), np.zeros(0, np.int32))
+    assert (empty.owner_at(r[:5], c[:5]) == -1).all()
+
+
 def test_bytes_round_trip_and_digest():
     """to_bytes/from_bytes round-trips every array; the digest changes with the layout,
     the resolution and the gutter."""

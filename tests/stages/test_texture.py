@@ -301,3 +301,23 @@ def test_temporal_flicker_of_a_static_head(tmp_path):
           f"(average of the views): ratio {ratio:.3f}")
     assert np.median(s_ref[m]) > 0, "sensor noise must show"
     assert ratio <= TEXTURE_FLICKER_RATIO_MAX
+
+
+def test_island_mask_from_the_layout_equals_the_area_average():
+    """The preview/QA island masks computed from the memoised layout (block counts of its
+    dense mask) equal the area average of the scattered texel list, with and without
+    the gutter, for sizes that divide the resolution (other sizes take the average)."""
+    from capture_pipeline.texel_map import build_texel_map
+    from stages.texture import _Layout, island_mask
+
+    uvs = np.array([[0.05, 0.05], [0.45, 0.05], [0.05, 0.45],
+                    [0.6, 0.2], [0.9, 0.2], [0.9, 0.8], [0.6, 0.8]], np.float32)
+    fu = np.array([[0, 1, 2], [3, 4, 5], [3, 5, 6]])
+    tm = build_texel_map(uvs, fu, 256, gutter=4)
+    lay = _Layout(tm, tm)
+    for size in (256, 64, 32, 100):
+        for inside_only in (False, True):
+            a = island_mask(tm, size, inside_only)
+            b = island_mask(tm, size, inside_only, layout=lay)
+            assert a.shape == (size, size) and (a == b).all(), (size, inside_only)
+            assert 0.1 < a.mean() < 0.6
