@@ -14,16 +14,19 @@ full-resolution texel in one pass, texel-major, from arrays that are all in memo
 * ``pxd (V, G, G, 2) float32`` each view's full-resolution pixel position of every
   geometry texel and ``wd (V, G, G) float32`` its weight (0: not seen);
 * ``images (V, H, W, 3)`` uint8 or uint16 encoded camera frames and ``lut`` the
-  transfer function's decoding table (float32, linear), ``lows (V, h, w, 3) float32``
-  their linear Gaussian level ``L``;
+  transfer function's decoding table (float32, linear), ``lowg (V, G, G, 3) float32``
+  each view's linear Gaussian level ``L`` sampled at the geometry texels it sees (what
+  :func:`low_band` samples for the low band, kept per view);
 * ``colour (V, 3, 4) float32`` the per-camera colour matrices (only the linear part acts
   on the band-pass).
 
 Per full texel at geometry position ``(gx, gy) = ((c + .5) / s - .5, (r + .5) / s - .5)``:
-``rgb = bilinear(low) + sum_k w_k M_k (cubic(image_k, p_k) - bilinear(low_k, p_k / 2^L))
-/ sum_k w_k`` over the ``K`` best views of the nearest geometry texel, where ``p_k`` and
-``w_k`` are bilinear in that view's positions and weights (positions averaged over the
-corners the view sees, so a view's edge never drags a position off the image).  Cubic
+``rgb = bilinear(low) + sum_k w_k M_k (cubic(image_k, p_k) - l_k) / sum_k w_k`` over the
+``K`` best views of the nearest geometry texel, where ``w_k`` is bilinear in that view's
+weights and ``p_k``, ``l_k`` are its positions and level-``L`` samples averaged over the
+geometry corners the view sees (so a view's edge never drags a position off the image):
+the band each view contributes is its image minus the same low band the geometry grid
+blends, interpolated the same way.  Cubic
 is Keys' convolution kernel with ``a = -0.75`` (R. Keys, "Cubic convolution
 interpolation for digital image processing", IEEE TASSP 1981; OpenCV's INTER_CUBIC),
 border replicated; the taps are decoded through ``lut`` before interpolation (linear
@@ -128,8 +131,8 @@ def _cubic3(img, lut, x, y):
 
 
 @njit(cache=True, parallel=True)
-def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lows,
-             colour, level_scale, cubic, detail_power, min_ratio, out):
+def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
+             colour, cubic, detail_power, min_ratio, out):
     R = inside.shape[0]
     K = topi.shape[0]
     s = np.float32(G) / np.float32(R)
@@ -189,35 +192,52 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lows,
                 a01 = wd[v, ya, xb]
                 a10 = wd[v, yb, xa]
                 a11 = wd[v, yb, xb]
-                # position: bilinear over the corners this view sees
+                # position and low band: bilinear over the corners this view sees
                 sw = zero
                 px = zero
                 py = zero
+                l0 = zero
+                l1 = zero
+                l2 = zero
                 if a00 > zero:
                     sw += w00
                     px += w00 * pxd[v, ya, xa, 0]
                     py += w00 * pxd[v, ya, xa, 1]
+                    l0 += w00 * lowg[v, ya, xa, 0]
+                    l1 += w00 * lowg[v, ya, xa, 1]
+                    l2 += w00 * lowg[v, ya, xa, 2]
                 if a01 > zero:
                     sw += w01
                     px += w01 * pxd[v, ya, xb, 0]
                     py += w01 * pxd[v, ya, xb, 1]
+                    l0 += w01 * lowg[v, ya, xb, 0]
+                    l1 += w01 * lowg[v, ya, xb, 1]
+                    l2 += w01 * lowg[v, ya, xb, 2]
                 if a10 > zero:
                     sw += w10
                     px += w10 * pxd[v, yb, xa, 0]
                     py += w10 * pxd[v, yb, xa, 1]
+                    l0 += w10 * lowg[v, yb, xa, 0]
+                    l1 += w10 * lowg[v, yb, xa, 1]
+                    l2 += w10 * lowg[v, yb, xa, 2]
                 if a11 > zero:
                     sw += w11
                     px += w11 * pxd[v, yb, xb, 0]
                     py += w11 * pxd[v, yb, xb, 1]
+                    l0 += w11 * lowg[v, yb, xb, 0]
+                    l1 += w11 * lowg[v, yb, xb, 1]
+                    l2 += w11 * lowg[v, yb, xb, 2]
                 px /= sw
                 py /= sw
+                l0 /= sw
+                l1 /= sw
+                l2 /= sw
                 if detail_power != one:
                     w = w ** detail_power
                 if cubic:
                     s0, s1, s2 = _cubic3(images[v], lut, px, py)
                 else:
                     s0, s1, s2 = _bilinear3(images[v], lut, px, py)
-                l0, l1, l2 = _bilinear3(lows[v], lut, px * level_scale, py * level_scale)
                 d0 = s0 - l0
                 d1 = s1 - l1
                 d2 = s2 - l2
@@ -236,7 +256,7 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lows,
 
 
 @njit(cache=True, parallel=True)
-def _low_band(wd, pxd, img, lut, M, level_scale, cubic, lnum, lden):
+def _low_band(wd, pxd, img, lut, M, level_scale, cubic, lnum, lden, keep, lsamp):
     for i in prange(wd.shape[0]):
         w = wd[i]
         if not w > 0:
@@ -247,6 +267,10 @@ def _low_band(wd, pxd, img, lut, M, level_scale, cubic, lnum, lden):
             r, g, b = _cubic3(img, lut, x, y)
         else:
             r, g, b = _bilinear3(img, lut, x, y)
+        if keep:
+            lsamp[i, 0] = r
+            lsamp[i, 1] = g
+            lsamp[i, 2] = b
         for ch in range(3):
             lnum[i, ch] += w * (M[ch, 0] * r + M[ch, 1] * g + M[ch, 2] * b + M[ch, 3])
         lden[i] += w
@@ -267,8 +291,8 @@ def _copy_gutter(texel, src_texel, R, out):
 
 def compose(inside: np.ndarray, low: np.ndarray,
             cover: np.ndarray, topi: np.ndarray, pxd: np.ndarray, wd: np.ndarray,
-            images: np.ndarray, lut: np.ndarray, lows: np.ndarray, colour: np.ndarray,
-            level: int, cubic: bool, detail_power: float, out: np.ndarray,
+            images: np.ndarray, lut: np.ndarray, lowg: np.ndarray, colour: np.ndarray,
+            cubic: bool, detail_power: float, out: np.ndarray,
             min_ratio: float = 0.0) -> np.ndarray:
     """Fill the planes ``out (4, R, R) float32`` (R, G, B, coverage) where the mask
     ``inside (R, R)`` (bool or uint8) is set (module docstring); other texels of ``out`` are left as they are.  Integer
@@ -284,9 +308,13 @@ def compose(inside: np.ndarray, low: np.ndarray,
     if pxd.shape != (V, G, G, 2) or wd.shape != (V, G, G) or colour.shape != (V, 3, 4):
         raise ValueError(f"compose: pxd {pxd.shape}, wd {wd.shape}, colour {colour.shape} "
                          f"must be ({V}, {G}, {G}, 2), ({V}, {G}, {G}), ({V}, 3, 4)")
-    if images.ndim != 4 or images.shape[3] != 3 or lows.shape[0] != V or lows.shape[3] != 3:
-        raise ValueError(f"compose: images {images.shape} and lows {lows.shape} must be "
-                         "(V, H, W, 3) and (V, h, w, 3)")
+    if images.ndim != 4 or images.shape[3] != 3:
+        raise ValueError(f"compose: images must be (V, H, W, 3), got {images.shape}")
+    K = topi.shape[0]
+    if K > 0 and lowg.shape != (V, G, G, 3):
+        raise ValueError(f"compose: lowg must be ({V}, {G}, {G}, 3), got {lowg.shape}")
+    if K == 0:
+        lowg = np.zeros((V, 1, 1, 3), np.float32)  # no high band: never read
     need = {np.dtype(np.uint8): 256, np.dtype(np.uint16): 65536, np.dtype(np.float32): 0}
     if images.dtype not in need or lut.size < need[images.dtype]:
         raise ValueError(f"compose: images must be uint8/uint16 (with a full decoding lut) or "
@@ -298,24 +326,31 @@ def compose(inside: np.ndarray, low: np.ndarray,
     _compose(np.ascontiguousarray(inside).view(np.uint8), G,
                  np.ascontiguousarray(low, np.float32), np.ascontiguousarray(cover, np.float32),
                  np.ascontiguousarray(topi, np.int16), pxd, wd, images,
-                 np.ascontiguousarray(lut, np.float32), np.ascontiguousarray(lows, np.float32),
-                 np.ascontiguousarray(colour, np.float32), np.float32(0.5 ** level), bool(cubic),
+                 np.ascontiguousarray(lut, np.float32), np.ascontiguousarray(lowg, np.float32),
+                 np.ascontiguousarray(colour, np.float32), bool(cubic),
                  np.float32(detail_power), np.float32(min_ratio), out)
     return out
 
 
 def low_band(wd: np.ndarray, pxd: np.ndarray, img: np.ndarray, lut: np.ndarray, colour: np.ndarray,
-             level: int, cubic: bool, lnum: np.ndarray, lden: np.ndarray) -> None:
+             level: int, cubic: bool, lnum: np.ndarray, lden: np.ndarray,
+             samples: np.ndarray | None = None) -> None:
     """Add one view to the low band: where its weight ``wd (M,)`` is positive,
     ``lnum += w * (M[:, :3] @ sample(img, pxd / 2^level) + M[:, 3])`` and ``lden += w``;
     ``pxd (M, 2)`` full-resolution pixels, ``img`` the view's level-``level`` linear
     float32 image (or, at level 0, the image as read with its decoding ``lut``),
-    sampled bilinearly (bicubically with ``cubic``), ``lnum (M, 3)``, ``lden (M,)``."""
+    sampled bilinearly (bicubically with ``cubic``), ``lnum (M, 3)``, ``lden (M,)``.
+    ``samples (M, 3)`` float32, optional, receives the samples themselves (camera RGB)
+    where ``w > 0`` (:func:`compose`'s ``lowg``)."""
     if lut.size == 0:
         lut = np.zeros(1, np.float32)
+    keep = samples is not None
+    if keep and (samples.shape != (wd.shape[0], 3) or samples.dtype != np.float32):
+        raise ValueError(f"low_band: samples must be ({wd.shape[0]}, 3) float32, got "
+                         f"{samples.shape} {samples.dtype}")
     _low_band(wd, pxd, img, np.ascontiguousarray(lut, np.float32),
               np.ascontiguousarray(colour, np.float32), np.float32(0.5 ** level), bool(cubic),
-              lnum, lden)
+              lnum, lden, keep, samples if keep else np.zeros((1, 3), np.float32))
 
 
 def copy_gutter(texel: np.ndarray, src_texel: np.ndarray, resolution: int, out: np.ndarray) -> None:

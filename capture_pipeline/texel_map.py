@@ -64,9 +64,14 @@ class TexelMap:
         flat = np.asarray(rows, np.int64) * self.resolution + np.asarray(cols, np.int64)
         if self.n == 0:
             return np.full(flat.shape, -1, np.int64)
-        k = np.minimum(np.searchsorted(self.texel, flat), self.n - 1)
-        hit = (np.asarray(self.texel[k]) == flat) & np.asarray(self.inside[k])
-        return np.where(hit, np.asarray(self.tri[k], np.int64), -1)
+        texel = np.asarray(self.texel)
+        order = np.argsort(flat, axis=None, kind="stable")  # sorted keys: near pages in turn
+        k = np.empty(flat.size, np.int64)
+        # keys in the list's dtype: mixed dtypes would cast (copy) the whole list
+        k[order] = np.searchsorted(texel, flat.reshape(-1)[order].astype(texel.dtype))
+        k = np.minimum(k, self.n - 1).reshape(flat.shape)
+        hit = (texel[k] == flat) & np.asarray(self.inside)[k]
+        return np.where(hit, np.asarray(self.tri)[k].astype(np.int64), -1)
 
     def scatter(self, values: np.ndarray, fill: float = 0.0, dtype=None) -> np.ndarray:
         """Compact per-texel values ``(N, ...)`` -> dense ``(R, R, ...)`` image."""

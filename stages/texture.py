@@ -45,7 +45,7 @@ from capture_pipeline.texel_map import TexelMap, get_texel_map, stored_digest
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps
 
-VERSION = "8"  # 8: QA interior step from every (R / 1024)-th row above 1K (was R / 2048); 7: compiled kernels (numba)
+VERSION = "9"  # 9: each view's high band minus its own low band interpolated from the geometry grid; 8: QA interior step from every (R / 1024)-th row above 1K; 7: compiled kernels (numba)
 
 
 @dataclass(frozen=True)
@@ -346,7 +346,9 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
             colour = np.ascontiguousarray(colour[:, :, [2, 1, 0, 3]])
         timings["blending"] += time.perf_counter() - t0
 
-        # low band: every view's level-L image at the geometry texels it sees
+        # low band: every view's level-L image at the geometry texels it sees (kept per
+        # view, lowg, for the high band's subtraction)
+        lowg = np.zeros((V, G, G, 3) if K > 0 else (V, 1, 1, 3), dtype=np.float32)
         for v, cam in enumerate(cams):
             t0 = time.perf_counter()
             views.wait(v)
@@ -359,7 +361,9 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
             # L = 0: a plain average of the full images as read (decoded per tap)
             img = views.lows[v] if L > 0 else views.stack[v]
             low_band(wd[v], pxd[v], img, views.lut if L == 0 else np.zeros(0, np.float32),
-                     colour[v], L, cfg.cubic and L == 0, lnum, lden)
+                     colour[v], L, cfg.cubic and L == 0, lnum, lden,
+                     samples=lowg[v].reshape(GG, 3) if K > 0 else None)
+            views.lows[v] = None  # sampled: the level image is no longer needed
             timings["sampling"] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -376,12 +380,9 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
         R = tm.resolution
         planes = np.zeros((4, R, R), dtype=np.float32)
         stack = views.stack if views.stack is not None else np.zeros((V, 1, 1, 3), np.float32)
-        lows = (np.stack([lw if lw is not None else np.zeros_like(next(x for x in views.lows if x is not None))
-                          for lw in views.lows]) if L > 0 and any(x is not None for x in views.lows)
-                else np.zeros((V, 1, 1, 3), np.float32))
         t1 = time.perf_counter()
         compose(lay.inside, low_d, cover_d.reshape(G, G), topi, pxd.reshape(V, G, G, 2),
-                wd.reshape(V, G, G), stack, views.lut, lows, colour, L, cfg.cubic,
+                wd.reshape(V, G, G), stack, views.lut, lowg, colour, cfg.cubic,
                 cfg.detail_power, planes, cfg.detail_min_ratio)
         timings["compose"] = time.perf_counter() - t1  # (part of sampling)
         copy_gutter(lay.gut_texel, lay.gut_src, R, planes)

@@ -1,7 +1,7 @@
 """The fused full-resolution compose (capture_pipeline.sampling) against a float64 numpy
 transcription of its formula (module docstring: bilinear low band + weighted high band of
-the K best views, Keys cubic taps decoded through the table, positions averaged over the
-corners a view sees), on random views; the integer and float image paths agree; the
+the K best views, Keys cubic taps decoded through the table minus the view's own low band,
+positions and low band averaged over the corners a view sees), on random views; the integer and float image paths agree; the
 result does not depend on the thread count; the gutter copy and the low band."""
 
 from __future__ import annotations
@@ -61,8 +61,12 @@ def _scene(seed=0, G=16, R=64, V=3, K=2):
                              rng.uniform(-0.05, 0.05, (V, 3, 1))], axis=2).astype(np.float32)
     inside = rng.random((R, R)) < 0.8
     topi = top_views(wd.reshape(V, -1), K)[0]
+    # each view's level-2 image at the geometry texels it sees (what low_band samples)
+    lowg = np.stack([np.where(wd[v][..., None] > 0, _bilinear(lows[v], pxd[v, ..., 0].ravel() / 4,
+                                                            pxd[v, ..., 1].ravel() / 4).reshape(G, G, 3), 0)
+                     for v in range(V)]).astype(np.float32)
     return dict(inside=inside, low=low, cover=cover, topi=topi, pxd=pxd, wd=wd, images=imgs,
-                lut=lut, lows=lows, colour=colour), rng
+                lut=lut, lows=lows, lowg=lowg, colour=colour), rng
 
 
 def _reference(sc, min_ratio=0.0):
@@ -94,10 +98,12 @@ def _reference(sc, min_ratio=0.0):
         sw = sum(np.where(wd[v, yy, xx] > 0, b, 0) for yy, xx, b in corners)
         px = sum(np.where(wd[v, yy, xx] > 0, b * pxd[v, yy, xx, 0], 0) for yy, xx, b in corners)
         py = sum(np.where(wd[v, yy, xx] > 0, b * pxd[v, yy, xx, 1], 0) for yy, xx, b in corners)
+        lg = sum(np.where(wd[v, yy, xx] > 0, b, 0)[:, None] * sc["lowg"][v, yy, xx] for yy, xx, b in corners)
         px, py = px / np.where(use, sw, 1), py / np.where(use, sw, 1)
+        lg = lg / np.where(use, sw, 1)[:, None]
         for vv in np.unique(v[use]):
             m = use & (v == vv)
-            d = _cubic(lin[vv], px[m], py[m]) - _bilinear(sc["lows"][vv].astype(np.float64), px[m] / 4, py[m] / 4)
+            d = _cubic(lin[vv], px[m], py[m]) - lg[m]
             num[m] += ws[k][m, None] * (d @ sc["colour"][vv][:, :3].T.astype(np.float64))
             den[m] += ws[k][m]
     rgb = base + num / np.where(den > 0, den, 1)[:, None]
@@ -109,7 +115,7 @@ def _run(sc, images=None, lut=None, min_ratio=0.0):
     out = np.zeros((4, R, R), np.float32)
     compose(sc["inside"], sc["low"], sc["cover"], sc["topi"], sc["pxd"], sc["wd"],
             sc["images"] if images is None else images, sc["lut"] if lut is None else lut,
-            sc["lows"], sc["colour"], 2, True, 1.0, out, min_ratio=min_ratio)
+            sc["lowg"], sc["colour"], True, 1.0, out, min_ratio=min_ratio)
     return out
 
 
@@ -144,16 +150,22 @@ def test_integer_and_float_images_agree_and_threads_do_not_matter():
 
 
 def test_low_band_and_gutter():
-    """low_band adds w * (M @ bilinear(low image, px / 4) + offset) where w > 0; copy_gutter
-    copies every listed texel from its source."""
+    """low_band adds w * (M @ bilinear(low image, px / 4) + offset) where w > 0 and keeps
+    the samples there (what compose's lowg holds); copy_gutter copies every listed texel
+    from its source."""
     sc, rng = _scene(seed=5)
     v, G = 1, sc["wd"].shape[1]
     lnum, lden = np.zeros((G * G, 3), np.float32), np.zeros(G * G, np.float32)
     wd, pxd = sc["wd"][v].reshape(-1), sc["pxd"][v].reshape(-1, 2)
-    low_band(wd, pxd, sc["lows"][v], np.zeros(0, np.float32), sc["colour"][v], 2, False, lnum, lden)
+    samples = np.full((G * G, 3), -1.0, np.float32)
+    low_band(wd, pxd, sc["lows"][v], np.zeros(0, np.float32), sc["colour"][v], 2, False, lnum, lden,
+             samples=samples)
     M = sc["colour"][v].astype(np.float64)
-    ref = _bilinear(sc["lows"][v].astype(np.float64), pxd[:, 0] / 4.0, pxd[:, 1] / 4.0) @ M[:, :3].T + M[:, 3]
+    raw = _bilinear(sc["lows"][v].astype(np.float64), pxd[:, 0] / 4.0, pxd[:, 1] / 4.0)
+    ref = raw @ M[:, :3].T + M[:, 3]
     np.testing.assert_allclose(lnum, np.where(wd[:, None] > 0, wd[:, None] * ref, 0), atol=1e-5)
+    np.testing.assert_allclose(samples[wd > 0], raw[wd > 0], atol=1e-6)
+    assert (samples[wd <= 0] == -1).all() and (wd <= 0).any()
     np.testing.assert_array_equal(lden, wd)
     out = rng.random((4, 8, 8)).astype(np.float32)
     dst, src = np.array([0, 9, 63], np.int32), np.array([5, 9, 1], np.int32)
@@ -167,7 +179,10 @@ def test_bad_shapes():
     sc, _ = _scene()
     with pytest.raises(ValueError, match=r"compose: out must be \(4, 64, 64\) float32"):
         compose(sc["inside"], sc["low"], sc["cover"], sc["topi"], sc["pxd"], sc["wd"], sc["images"],
-                sc["lut"], sc["lows"], sc["colour"], 2, True, 1.0, np.zeros((64, 64, 4), np.float32))
+                sc["lut"], sc["lowg"], sc["colour"], True, 1.0, np.zeros((64, 64, 4), np.float32))
     with pytest.raises(ValueError, match=r"images must be uint8/uint16 \(with a full decoding lut\)"):
         compose(sc["inside"], sc["low"], sc["cover"], sc["topi"], sc["pxd"], sc["wd"], sc["images"],
-                sc["lut"][:10], sc["lows"], sc["colour"], 2, True, 1.0, np.zeros((4, 64, 64), np.float32))
+                sc["lut"][:10], sc["lowg"], sc["colour"], True, 1.0, np.zeros((4, 64, 64), np.float32))
+    with pytest.raises(ValueError, match=r"compose: lowg must be \(3, 16, 16, 3\)"):
+        compose(sc["inside"], sc["low"], sc["cover"], sc["topi"], sc["pxd"], sc["wd"], sc["images"],
+                sc["lut"], sc["lows"], sc["colour"], True, 1.0, np.zeros((4, 64, 64), np.float32))
