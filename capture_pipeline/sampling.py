@@ -20,7 +20,9 @@ full-resolution texel in one pass, texel-major, from arrays that are all in memo
 * ``colour (V, 3, 4) float32`` the per-camera colour matrices (only the linear part acts
   on the band-pass).
 
-Per full texel at geometry position ``(gx, gy) = ((c + .5) / s - .5, (r + .5) / s - .5)``:
+Per full texel at geometry position ``(gx, gy) = ((c + .5) / s - .5, (r + .5) / s - .5)``
+(coverage bilinear, but 0 where the nearest geometry texel's is: a texel is unobserved
+exactly where the per-texel view count, taken at the nearest geometry texel, is 0):
 ``rgb = bilinear(low) + sum_k w_k M_k (cubic(image_k, p_k) - l_k) / sum_k w_k`` over the
 ``K`` best views of the nearest geometry texel, where ``w_k`` is bilinear in that view's
 weights and ``p_k``, ``l_k`` are its positions and level-``L`` samples averaged over the
@@ -150,7 +152,8 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
         y0 = np.floor(gy)
         fy = np.float32(gy - y0)
         ya, yb = _clampi(int(y0), G), _clampi(int(y0) + 1, G)
-        grow = _clampi(int(np.rint(gy)), G) * G
+        gyn = _clampi(int(np.rint(gy)), G)
+        grow = gyn * G
         for c in range(c0, min(R, c0 + _TILE)):
             if not inside[r, c]:
                 continue
@@ -165,7 +168,10 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
             w11 = fx * fy
             cov = (cover[ya, xa] * w00 + cover[ya, xb] * w01 + cover[yb, xa] * w10
                    + cover[yb, xb] * w11)
-            g = grow + _clampi(int(np.rint(gx)), G)
+            gxn = _clampi(int(np.rint(gx)), G)
+            g = grow + gxn
+            if cover[gyn, gxn] == zero:
+                cov = zero  # the nearest grid texel is unseen: so is this texel
             hn0 = zero
             hn1 = zero
             hn2 = zero

@@ -19,7 +19,8 @@ of frames it writes (schema ``texture`` v1):
   chunk's frames of the texture on the ``S`` grid (for the temporal flicker QA).
 
 Per-frame algorithm (docs/texture.md): positions and normals on a ``geometry`` texel
-grid (``min(resolution, geometry_resolution)``), per camera a z-buffer of the mesh and a
+grid (:func:`geometry_grid`: ``geometry_resolution``, by default half the texture up to
+1024), per camera a z-buffer of the mesh and a
 distance-to-edge map, a depth test and a weight per texel and view
 (:func:`capture_pipeline.blend.view_weight`); colours band-split: low band = weighted
 mean of all views' Gaussian-pyramid level ``band_level`` on the geometry grid, high band
@@ -45,7 +46,7 @@ from capture_pipeline.texel_map import TexelMap, get_texel_map, stored_digest
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps
 
-VERSION = "9"  # 9: each view's high band minus its own low band interpolated from the geometry grid; 8: QA interior step from every (R / 1024)-th row above 1K; 7: compiled kernels (numba)
+VERSION = "10"  # 10: default geometry grid = half the texture (up to 1024), alpha 0 where the nearest grid texel is unseen; 9: each view's high band minus its own low band interpolated from the geometry grid; 8: QA interior step from every (R / 1024)-th row above 1K; 7: compiled kernels (numba)
 
 
 @dataclass(frozen=True)
@@ -54,9 +55,10 @@ class Config:
 
     resolution: int = field_doc(2048, "texture width = height in texels (512..8192)")
     geometry_resolution: int = field_doc(
-        1024, "texel grid on which positions, visibility and weights are computed; when "
-              "smaller than resolution they are interpolated bilinearly (pixel positions, "
-              "weights) to full resolution")
+        0, "texel grid on which positions, visibility and weights are computed; when "
+           "smaller than resolution they are interpolated bilinearly (pixel positions, "
+           "weights) to full resolution; 0: min(1024, resolution / 2), or "
+           "min(1024, resolution) with band_level 0")
     cameras: tuple = field_doc((), "camera ids to use (empty: every rig camera in the capture)")
     cos_power: float = field_doc(2.0, "exponent k of cos(view angle) in the view weight")
     footprint_power: float = field_doc(1.0, "exponent of the image-space texel area (f/z)^2 "
@@ -95,8 +97,10 @@ class Config:
                                   "capture frames); empty: every frame of the mesh sequence")
 
     def __post_init__(self) -> None:
-        if not 512 <= self.resolution <= 8192 or not 64 <= self.geometry_resolution <= 8192:
-            raise ValueError("resolution must be in 512..8192 and geometry_resolution in 64..8192")
+        if not 512 <= self.resolution <= 8192 or not (
+                self.geometry_resolution == 0 or 64 <= self.geometry_resolution <= 8192):
+            raise ValueError("resolution must be in 512..8192 and geometry_resolution 0 (auto) "
+                             "or in 64..8192")
         if self.band_level < 0 or self.band_level > 6 or self.detail_views < 1:
             raise ValueError("band_level must be 0..6 and detail_views >= 1")
         if not 0 < self.grazing_limit_deg < 90 or self.depth_scale <= 0 or self.depth_scale > 1:
@@ -122,11 +126,30 @@ class FrameTexture:
     timings: dict
 
 
+#: The automatic geometry grid: half the texture, at most this.  Measured on the GT test
+#: (512 texture, 12 cameras): grid 256 gave 42.2-42.4 dB, 512 (= texture) 41.8-41.9 dB,
+#: 128 40.5 dB; on the peer bench (1024): 512 gave 44.71 dB, 1024 44.78 dB at 0.7x the
+#: time.  Above 2K the grid stays at 1024 (8 full texels per grid texel at 8K).
+AUTO_GEOMETRY_MAX = 1024
+
+
+def geometry_grid(cfg: Config) -> int:
+    """The geometry grid's resolution for ``cfg`` (``geometry_resolution``; 0 = auto: half
+    the texture, or the texture itself with ``band_level`` 0, at most
+    :data:`AUTO_GEOMETRY_MAX`)."""
+    R = cfg.resolution
+    if cfg.geometry_resolution:
+        return min(R, cfg.geometry_resolution)
+    if cfg.band_level == 0:  # no band split: every colour comes from the grid itself
+        return min(AUTO_GEOMETRY_MAX, R)
+    return min(AUTO_GEOMETRY_MAX, R // 2)
+
+
 def texel_maps(uvs, face_uvs, cfg: Config, store=None) -> tuple[TexelMap, TexelMap]:
     """The full-resolution map and the geometry-grid map (memoised per layout in the
     process and, given the ``store``, content-addressed there)."""
     R = cfg.resolution
-    G = min(R, cfg.geometry_resolution)
+    G = geometry_grid(cfg)
     tm = get_texel_map(uvs, face_uvs, R, cfg.gutter, store=store)
     if G == R:
         return tm, tm

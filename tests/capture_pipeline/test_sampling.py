@@ -56,7 +56,7 @@ def _scene(seed=0, G=16, R=64, V=3, K=2):
     wd = np.where(rng.random((V, G, G)) < 0.7, rng.uniform(0.1, 1.0, (V, G, G)), 0).astype(np.float32)
     pxd = np.stack([rng.uniform(-2, W + 1, (V, G, G)), rng.uniform(-2, H + 1, (V, G, G))], -1).astype(np.float32)
     low = rng.uniform(0, 1, (G, G, 3)).astype(np.float32)
-    cover = rng.uniform(0, 1, (G, G)).astype(np.float32)
+    cover = np.where(rng.random((G, G)) < 0.8, rng.uniform(0, 1, (G, G)), 0).astype(np.float32)
     colour = np.concatenate([np.eye(3)[None] * rng.uniform(0.8, 1.2, (V, 1, 1)),
                              rng.uniform(-0.05, 0.05, (V, 3, 1))], axis=2).astype(np.float32)
     inside = rng.random((R, R)) < 0.8
@@ -84,6 +84,7 @@ def _reference(sc, min_ratio=0.0):
     corners = [(ys[0], xs[0], (1 - fx) * (1 - fy)), (ys[0], xs[1], fx * (1 - fy)),
                (ys[1], xs[0], (1 - fx) * fy), (ys[1], xs[1], fx * fy)]
     g = np.clip(np.rint(gy).astype(int), 0, G - 1) * G + np.clip(np.rint(gx).astype(int), 0, G - 1)
+    cov = np.where(sc["cover"].reshape(-1)[g] == 0, 0, cov)
     topi = sc["topi"][:, g]
     ws = []
     for k in range(topi.shape[0]):

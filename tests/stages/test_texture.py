@@ -36,7 +36,7 @@ from capture_pipeline.thresholds import (TEXTURE_FLICKER_RATIO_MAX, TEXTURE_MIN_
 from tests.conftest import ROOT, store_snapshot
 
 RES = 512
-OV = {"texture": {"resolution": RES, "geometry_resolution": RES}}
+OV = {"texture": {"resolution": RES}}  # the default geometry grid: RES / 2
 SYNTH = dict(frames=3, scale=0.125, cameras=12, seed=0, texture_size=RES)
 
 
@@ -237,7 +237,7 @@ def test_cli_end_to_end(gt_run, tmp_path):
     args = [sys.executable, "-m", "capture_pipeline.cli", "texture", str(root / "capture"),
             "--rig", str(root / "gt" / "rig.json"), "--meshes", str(root / "gt" / "meshes"),
             "--out", str(out), "--resolution", str(RES), "--frames", "1:3",
-            "--store", str(tmp_path / "store"), "--set", f"geometry_resolution={RES}"]
+            "--store", str(tmp_path / "store"), "--set", f"geometry_resolution={RES // 2}"]
     p = subprocess.run(args, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
     assert p.returncode == 0, p.stderr
     exrs = sorted(x.relative_to(out).as_posix() for x in out.rglob("*.exr"))
@@ -275,7 +275,8 @@ def test_temporal_flicker_of_a_static_head(tmp_path):
 
     Reference ("sensor noise after averaging the views"): the same frames through the
     same projection, visibility, weights and image interpolation (bicubic), blended as a
-    plain weighted mean of every view that sees the texel (band_level = 0), which is the
+    plain weighted mean of every view that sees the texel (band_level = 0, whose default
+    geometry grid is the texture itself, so every texel is its own weighted mean), which is the
     noise of averaging the views;
     the default band-split blend takes its high band from the best views only and must
     not be noisier than 1.2x that.  Both are compared by the median over texels seen by
@@ -321,3 +322,17 @@ def test_island_mask_from_the_layout_equals_the_area_average():
             b = island_mask(tm, size, inside_only, layout=lay)
             assert a.shape == (size, size) and (a == b).all(), (size, inside_only)
             assert 0.1 < a.mean() < 0.6
+
+
+def test_geometry_grid_rule():
+    """geometry_resolution 0 (the default) is half the texture up to 1024 (the texture
+    itself without a band split, whose colours all come from the grid); an explicit
+    grid is capped at the texture; other values are a config error."""
+    from stages.texture import Config, geometry_grid
+
+    assert [geometry_grid(Config(resolution=r)) for r in (512, 1024, 2048, 8192)] == [256, 512, 1024, 1024]
+    assert geometry_grid(Config(resolution=512, band_level=0)) == 512
+    assert geometry_grid(Config(resolution=1024, geometry_resolution=300)) == 300
+    assert geometry_grid(Config(resolution=1024, geometry_resolution=4096)) == 1024
+    with pytest.raises(ValueError, match="geometry_resolution 0 \\(auto\\) or in 64..8192"):
+        Config(resolution=1024, geometry_resolution=32)
