@@ -46,7 +46,7 @@ from capture_pipeline.texel_map import TexelMap, get_texel_map, stored_digest
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps
 
-VERSION = "10"  # 10: default geometry grid = half the texture (up to 1024), alpha 0 where the nearest grid texel is unseen; 9: each view's high band minus its own low band interpolated from the geometry grid; 8: QA interior step from every (R / 1024)-th row above 1K; 7: compiled kernels (numba)
+VERSION = "11"  # 11: previews through the 16-bit sRGB table; 10: default geometry grid = half the texture (up to 1024), alpha 0 where the nearest grid texel is unseen; 9: each view's high band minus its own low band interpolated from the geometry grid; 8: QA interior step from every (R / 1024)-th row above 1K; 7: compiled kernels (numba)
 
 
 @dataclass(frozen=True)
@@ -454,14 +454,14 @@ def island_mask(tm: TexelMap, size: int, inside_only: bool = False,
 def preview_png(small: np.ndarray, island: np.ndarray) -> bytes:
     """8-bit sRGB preview of a downsampled RGBA texture ``(S, S, 4)`` and its island mask
     ``(S, S)``; unobserved texels of the islands magenta, background black."""
-    from capture_pipeline.exchange.images import encode_png, to_srgb8
+    from capture_pipeline.exchange.images import encode_png, to_srgb8_fast
 
     a = small[:, :, 3]
     rgb = small[:, :, :3].copy()
     unseen = island & (a < 1e-3)
     rgb[unseen] = UNSEEN_RGB
     rgb[~island] = 0
-    return encode_png(to_srgb8(rgb), compression=1)  # a preview: speed over size
+    return encode_png(to_srgb8_fast(rgb), compression=1)  # a preview: speed over size
 
 
 def encode_exr(planes: np.ndarray) -> bytes:

@@ -141,6 +141,16 @@ def test_srgb_curve_reference_points_and_inverse():
     assert np.all(np.diff(lut) > 0)
 
 
+def test_fast_srgb8_table_is_within_one_code():
+    """to_srgb8_fast (16-bit table) equals to_srgb8 on all but a few values near code
+    boundaries, and is never more than one code off; 0, 1 and out-of-range values clip."""
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.random(200_000, dtype=np.float32) ** 3, [-1.0, 0.0, 1.0, 2.0]]).astype(np.float32)
+    a, b = im.to_srgb8(x).astype(int), im.to_srgb8_fast(x).astype(int)
+    assert np.abs(a - b).max() <= 1 and (a != b).mean() < 0.01
+    assert b[-4:].tolist() == [0, 0, 255, 255]
+
+
 def test_bad_bytes_raise_input_error():
     with pytest.raises(InputError, match="broken.png"):
         im.decode_image(b"not an image", ".png", "broken.png")
