@@ -183,8 +183,12 @@ def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half"
     if planes.ndim != 3 or len(names) != planes.shape[0]:
         raise ValueError(f"write_exr: planes {planes.shape} must be (C, H, W) with C = "
                          f"{len(names)} names")
-    dt = np.float16 if pixel_type == "half" else np.float32
-    chans = {name: np.ascontiguousarray(planes[i], dtype=dt) for i, name in enumerate(names)}
+    if pixel_type == "half":  # numpy's astype bits, compiled (capture_pipeline.half)
+        from capture_pipeline.half import to_half  # noqa: PLC0415
+
+        chans = {name: to_half(planes[i]) for i, name in enumerate(names)}
+    else:
+        chans = {name: np.ascontiguousarray(planes[i], dtype=np.float32) for i, name in enumerate(names)}
     # tiles are written in INCREASING_Y order whatever the thread count
     OpenEXR.set_global_thread_count(_cpus() if threads is None else max(0, int(threads)))
     tiles = OpenEXR.TileDescription()

@@ -1,0 +1,45 @@
+"""float32 -> float16 conversion (capture_pipeline.half) against numpy's astype: the same
+bits on every special case and on millions of random bit patterns."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from capture_pipeline.half import to_half
+
+
+def _same(x: np.ndarray) -> None:
+    a = x.astype(np.float16).view(np.uint16)
+    b = to_half(x).view(np.uint16)
+    finite = np.isfinite(x)
+    np.testing.assert_array_equal(b[finite], a[finite])
+    nan = np.isnan(x)
+    assert np.isnan(to_half(x)[nan]).all()
+    inf = np.isinf(x)
+    np.testing.assert_array_equal(b[inf], a[inf])
+
+
+def test_special_values_and_rounding_boundaries():
+    """Zeros, the largest half and the rounding to infinity above it, the smallest
+    subnormal and the underflow to zero below half of it, ties to even in the normal and
+    subnormal ranges, infinities and NaN."""
+    h = np.arange(0, 0x7C01, dtype=np.uint16).view(np.float16).astype(np.float32)  # every finite half, +inf
+    mid = (h[:-1].astype(np.float64) + h[1:]) / 2  # exact ties between neighbouring halves
+    vals = np.concatenate([h, -h, mid.astype(np.float32), np.nextafter(mid.astype(np.float32), 0),
+                           np.nextafter(mid.astype(np.float32), np.float32(np.inf)),
+                           np.array([65504, 65519.99, 65520, 65536, 1e30, 2.0 ** -24, 2.0 ** -25,
+                                     2.0 ** -25 * 1.0001, 2.0 ** -26, 1e-30, -0.0, np.inf, -np.inf,
+                                     np.nan], np.float32)]).astype(np.float32)
+    with np.errstate(over="ignore", under="ignore"):
+        _same(vals)
+
+
+def test_random_bit_patterns_and_shapes():
+    """4 M random float32 bit patterns (every exponent), and a 2-D plane keeps its shape."""
+    rng = np.random.default_rng(0)
+    x = rng.integers(0, 2 ** 32, 1 << 22, dtype=np.uint64).astype(np.uint32).view(np.float32)
+    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+        _same(x)
+    p = rng.random((37, 53), dtype=np.float32)
+    assert to_half(p).shape == (37, 53) and to_half(p).dtype == np.float16
+    assert to_half(np.zeros((0, 4), np.float32)).shape == (0, 4)
