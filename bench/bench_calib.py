@@ -8,19 +8,28 @@ Peers:
   board poses), relative poses composed from camera 0 down the tree.
 - ``mrcal`` (Kogan, http://mrcal.secretsauce.net), when the system python has it
   (Debian ``python3-mrcal``): its ``mrcal.optimize`` on the same detections (LENSMODEL_
-  OPENCV5, flat board, its outlier rejection and regularisation), seeded with the chained
-  solution, run in a subprocess by ``/usr/bin/python3`` on exported arrays; its own
-  projection uncertainty (``mrcal.projection_uncertainty``, rms-stdev) at the board's
-  median distance is the yardstick for the intrinsics comparison (``mrcal.projection_diff``,
-  implied transform fitted).  Run twice: with mrcal's defaults, and "plain" (no outlier
-  rejection, no regularisation: the least-squares problem ours solves).
+  OPENCV5, flat board), seeded with the chained solution, run in a subprocess by
+  ``/usr/bin/python3`` on exported arrays, twice: "plain" (no outlier rejection, no
+  regularisation: the least-squares problem ours solves; our Huber knee of 1 px touches
+  6 of the 146k corners) and with mrcal's defaults (outlier rejection, regularisation).
+
+Intrinsics comparison: per camera the RMS over a 24x18 imager grid of the projection
+difference at the board's median distance after the implied rotation + translation
+between the two cameras' frames (mrcal.projection_diff's definition), divided by the
+compared mrcal solution's own projection uncertainty (mrcal.projection_uncertainty,
+rms-stdev) at the same points.  The implied transform is fitted here by Gauss-Newton in
+pixels over the whole grid to convergence: mrcal.projection_diff fits it on the central
+min(W, H)/6 disc only, from a random start with scipy's default tolerances, and on this
+rig its diff of a model with ITSELF is 0.03-0.06 px, 5-10x the uncertainty (reported as
+``projection_diff_self_px_max``, and its ratios as ``mrcal_projection_diff_ratio_*``).
+mrcal plain and mrcal defaults are also compared with each other, so the share of the
+difference that is mrcal's own choices (outlier rejection, regularisation) is visible.
 
 Reported: per method the worst / RMS camera-centre (mm) and orientation (deg) errors
 against ground truth after the rigid gauge alignment (calib.evaluate), worst focal error,
 worst lens projection error (px), solve seconds and peak memory (tracemalloc for the
-in-process solvers, the child's max RSS for mrcal); ratios chained/ours; our and the
-chained intrinsics' projection difference to mrcal's over the image divided by mrcal's
-uncertainty there.  JSON to bench/results/calib.json.
+in-process solvers, the child's max RSS for mrcal); ratios chained/ours; the intrinsics
+comparisons above.  JSON to bench/results/calib.json.
 """
 
 from __future__ import annotations
@@ -119,50 +128,104 @@ _MRCAL_SCRIPT = r'''
 import json, resource, sys, time
 import numpy as np
 import mrcal
+np.random.seed(0)  # mrcal.projection_diff's implied-transform fit starts at random
 d = np.load(sys.argv[1])
-plain = sys.argv[3] == "plain"
-oi = dict(intrinsics=d["intrinsics"].copy(), extrinsics_rt_fromref=d["extrinsics"].copy(),
-          frames_rt_toref=d["frames"].copy(), points=None,
-          observations_board=d["observations"].copy(),
-          indices_frame_camintrinsics_camextrinsics=d["indices"].astype(np.int32),
-          observations_point=None, indices_point_camintrinsics_camextrinsics=None,
-          lensmodel="LENSMODEL_OPENCV5", imagersizes=d["imagersizes"].astype(np.int32),
-          calibration_object_spacing=float(d["spacing"]), calobject_warp=None,
-          do_optimize_intrinsics_core=True, do_optimize_intrinsics_distortions=True,
-          do_optimize_extrinsics=True, do_optimize_frames=True, do_optimize_calobject_warp=False,
-          do_apply_outlier_rejection=not plain, do_apply_regularization=not plain, verbose=False)
-missing = int((oi["observations_board"][..., 2] < 0).sum())   # corners the detector did not give
-t0 = time.perf_counter()
-stats = mrcal.optimize(**oi)
-dt = time.perf_counter() - t0
-grid = d["grid"]; depth = d["depth"]
-unc = []
-for i in range(len(oi["intrinsics"])):
-    m = mrcal.cameramodel(optimization_inputs=oi, icam_intrinsics=i)
-    v = mrcal.unproject(grid, *m.intrinsics(), normalize=True) * depth[i]
-    unc.append(np.asarray(mrcal.projection_uncertainty(v, model=m, atinfinity=False, what="rms-stdev")).tolist())
-# Intrinsics of other solvers (ours, chained) against mrcal's, the way mrcal compares two
-# calibrations: mrcal.projection_diff fits the implied rotation/translation between the
-# two cameras' frames (a shift of the principal point that a small rotation undoes is
-# no difference), at the board's distance; divided by mrcal's own uncertainty there.
-cmp = {}
-for name in ("ours", "chained"):
-    ratios, diffs = [], []
-    for i in range(len(oi["intrinsics"])):
-        m = mrcal.cameramodel(optimization_inputs=oi, icam_intrinsics=i)
-        other = mrcal.cameramodel(intrinsics=("LENSMODEL_OPENCV5", d[name][i]), imagersize=d["imagersizes"][i])
-        difflen, _, q0, _ = mrcal.projection_diff((other, m), gridn_width=24, gridn_height=18,
-                                                  distance=float(depth[i]), use_uncertainties=False)
-        v = mrcal.unproject(q0, *m.intrinsics(), normalize=True) * depth[i]
-        u = mrcal.projection_uncertainty(v, model=m, atinfinity=False, what="rms-stdev")
-        diffs.append(float(np.sqrt(np.mean(difflen ** 2))))
-        ratios.append(float(np.sqrt(np.mean(difflen ** 2)) / np.sqrt(np.mean(u ** 2))))
-    cmp[name] = dict(diff_px_rms=diffs, ratio=ratios)
-out = dict(seconds=dt, compare=cmp, rms_px=float(stats["rms_reproj_error__pixels"]),
-           intrinsics=oi["intrinsics"].tolist(), extrinsics=oi["extrinsics_rt_fromref"].tolist(),
-           outliers=int((oi["observations_board"][..., 2] < 0).sum()) - missing, uncertainty_px=unc,
-           version=getattr(mrcal, "__version__", "2.x"),
-           peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+others = [k[len("other_"):] for k in d.files if k.startswith("other_")]
+grid = d["grid"]; depth = d["depth"]; size = d["imagersizes"][0]
+
+
+def inputs(mode):
+    plain = mode == "plain"
+    return dict(intrinsics=d["intrinsics"].copy(), extrinsics_rt_fromref=d["extrinsics"].copy(),
+                frames_rt_toref=d["frames"].copy(), points=None,
+                observations_board=d["observations"].copy(),
+                indices_frame_camintrinsics_camextrinsics=d["indices"].astype(np.int32),
+                observations_point=None, indices_point_camintrinsics_camextrinsics=None,
+                lensmodel="LENSMODEL_OPENCV5", imagersizes=d["imagersizes"].astype(np.int32),
+                calibration_object_spacing=float(d["spacing"]), calobject_warp=None,
+                do_optimize_intrinsics_core=True, do_optimize_intrinsics_distortions=True,
+                do_optimize_extrinsics=True, do_optimize_frames=True, do_optimize_calobject_warp=False,
+                do_apply_outlier_rejection=not plain, do_apply_regularization=not plain, verbose=False)
+
+
+def implied_diff(other, ref, distance):
+    """|ref's projection of T p - q| over a 24x18 imager grid, p the point ``other`` sees
+    at pixel q and ``distance``; T (rt) the implied transform, fitted by Gauss-Newton in
+    pixels from the identity to convergence.  mrcal.projection_diff fits T on the central
+    min(W,H)/6 disc only, from a random start, minimising the sum of squared angles^2
+    with scipy's default tolerances: its diff of a model with ITSELF is 0.03-0.06 px
+    here, 5-10x the uncertainty (reported as mrcal_projection_diff_self_px)."""
+    v, q0 = mrcal.sample_imager_unproject(24, 18, *size, *other.intrinsics(), normalize=True)
+    p0 = (v * distance).reshape(-1, 3)
+    q0 = q0.reshape(-1, 2)
+    rt = np.zeros(6)
+    for _ in range(30):
+        p1, dp_drt, _ = mrcal.transform_point_rt(rt, p0, get_gradients=True)
+        q1, dq_dp, _ = mrcal.project(p1, *ref.intrinsics(), get_gradients=True)
+        J = np.einsum("nij,njk->nik", dq_dp, dp_drt).reshape(-1, 6)
+        s = np.sqrt((J * J).sum(0)) + 1e-300
+        step = np.linalg.lstsq(J / s, -(q1 - q0).ravel(), rcond=None)[0] / s
+        rt = rt + step
+        if np.abs(step).max() < 1e-14:
+            break
+    q1 = mrcal.project(mrcal.transform_point_rt(rt, p0), *ref.intrinsics())
+    return np.linalg.norm(q1 - q0, axis=1), q0
+
+
+out = {"version": getattr(mrcal, "__version__", "2.x"), "modes": {}}
+models = {}
+for mode in ("plain", "default"):
+    oi = inputs(mode)
+    missing = int((oi["observations_board"][..., 2] < 0).sum())   # corners the detector did not give
+    t0 = time.perf_counter()
+    stats = mrcal.optimize(**oi)
+    dt = time.perf_counter() - t0
+    x = mrcal.optimizer_callback(**oi, no_jacobian=True, no_factorization=True)[1]
+    nm = mrcal.num_measurements_boards(**oi)
+    ms = [mrcal.cameramodel(optimization_inputs=oi, icam_intrinsics=i) for i in range(len(oi["intrinsics"]))]
+    models[mode] = ms
+    unc, u_grid = [], []
+    for i, m in enumerate(ms):
+        # one uncertainty evaluation per camera (each costs a factorisation) for both
+        # point sets: our grid (reported map) and mrcal's imager grid (the comparisons)
+        _, q0 = mrcal.sample_imager_unproject(24, 18, *size, *m.intrinsics(), normalize=True)
+        q = np.concatenate([grid, q0.reshape(-1, 2)])
+        v = mrcal.unproject(q, *m.intrinsics(), normalize=True) * depth[i]
+        u = np.asarray(mrcal.projection_uncertainty(v, model=m, atinfinity=False, what="rms-stdev"))
+        unc.append(u[:len(grid)].tolist())
+        u_grid.append(float(np.sqrt(np.mean(u[len(grid):] ** 2))))
+    out["modes"][mode] = dict(
+        seconds=dt, rms_px=float(stats["rms_reproj_error__pixels"]), cost_px2=float(np.sum(x[:nm] ** 2)),
+        intrinsics=oi["intrinsics"].tolist(), extrinsics=oi["extrinsics_rt_fromref"].tolist(),
+        outliers=int((oi["observations_board"][..., 2] < 0).sum()) - missing, uncertainty_px=unc,
+        u_grid=u_grid)
+
+# Every other solution's intrinsics against each mrcal solution's, divided by that
+# solution's own projection uncertainty (rms-stdev) at the same points (the same imager
+# grid for every comparison: u_grid above).
+for mode in ("plain", "default"):
+    cmp = {}
+    cands = {n: [mrcal.cameramodel(intrinsics=("LENSMODEL_OPENCV5", d["other_" + n][i]), imagersize=size)
+                 for i in range(len(depth))] for n in others}
+    cands.update({"mrcal_" + m: models[m] for m in models if m != mode})
+    u_grid = out["modes"][mode]["u_grid"]
+    for name, oms in cands.items():
+        ratios, diffs, pd_ratios = [], [], []
+        for i, m in enumerate(models[mode]):
+            e, _ = implied_diff(oms[i], m, float(depth[i]))
+            diffs.append(float(np.sqrt(np.mean(e ** 2))))
+            ratios.append(diffs[-1] / u_grid[i])
+            dl = mrcal.projection_diff((oms[i], m), gridn_width=24, gridn_height=18,
+                                       distance=float(depth[i]), use_uncertainties=False)[0]
+            pd_ratios.append(float(np.sqrt(np.mean(dl ** 2))) / u_grid[i])
+        cmp[name] = dict(diff_px_rms=diffs, ratio=ratios, projection_diff_ratio=pd_ratios)
+    # the floor of mrcal.projection_diff itself: each model against itself
+    self_px = [float(np.sqrt(np.mean(mrcal.projection_diff((m, m), gridn_width=24, gridn_height=18,
+                                                           distance=float(depth[i]), use_uncertainties=False)[0] ** 2)))
+               for i, m in enumerate(models[mode])]
+    self_fit = [float(np.sqrt(np.mean(implied_diff(m, m, float(depth[i]))[0] ** 2))) for i, m in enumerate(models[mode])]
+    out["modes"][mode].update(compare=cmp, projection_diff_self_px=self_px, implied_fit_self_px=self_fit)
+out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 json.dump(out, open(sys.argv[2], "w"))
 '''
 
@@ -173,10 +236,12 @@ def mrcal_available() -> bool:
     return subprocess.run([MRCAL_PY, "-c", "import mrcal"], capture_output=True).returncode == 0
 
 
-def run_mrcal(dets, spec, size, seed_K, seed_d, seed_extr, seed_board, depth, grid, others, plain=False):
-    """mrcal.optimize on the same detections in a /usr/bin/python3 subprocess; ``others``
-    ``{name: (n_cams, 9) intrinsics}`` are compared with mrcal's by mrcal.projection_diff."""
-    from calib.bundle import rodrigues
+def run_mrcal(dets, spec, size, seed_K, seed_d, seed_extr, seed_board, depth, grid, others):
+    """mrcal.optimize on the same detections in a /usr/bin/python3 subprocess, twice: "plain"
+    (no outlier rejection, no regularisation) and "default"; ``others`` ``{name: (n_cams, 9)
+    intrinsics}`` and each mrcal solution are compared with each mrcal solution.  Returns
+    ``{"plain": ..., "default": ...}`` with K, dist, extr per mode."""
+    from calib.bundle import rodrigues, rotmat
     obj = spec.object_points()
     s = spec.square_mm
     gi = np.rint((obj[:, :2] - obj[:, :2].min(0)) / s).astype(int)  # corner id -> (col, row)
@@ -202,23 +267,26 @@ def run_mrcal(dets, spec, size, seed_K, seed_d, seed_extr, seed_board, depth, gr
     extr = np.array([np.r_[rodrigues(seed_extr[c][0]), seed_extr[c][1]] for c in sorted(dets) if c != 0])
     with tempfile.TemporaryDirectory() as td:
         inp, outp, scr = Path(td) / "in.npz", Path(td) / "out.json", Path(td) / "run.py"
-        np.savez(inp, ours=np.array(others["ours"]), chained=np.array(others["chained"]), intrinsics=intr, extrinsics=extr, frames=frames, observations=np.array(rows),
-                 indices=np.array(idx), imagersizes=np.array([size] * len(intr)), spacing=s,
-                 grid=grid, depth=np.array([depth[c] for c in sorted(dets)]))
+        np.savez(inp, **{f"other_{k}": np.array(v) for k, v in others.items()}, intrinsics=intr, extrinsics=extr,
+                 frames=frames, observations=np.array(rows), indices=np.array(idx),
+                 imagersizes=np.array([size] * len(intr)), spacing=s, grid=grid,
+                 depth=np.array([depth[c] for c in sorted(dets)]))
         scr.write_text(_MRCAL_SCRIPT)
-        p = subprocess.run([MRCAL_PY, str(scr), str(inp), str(outp), "plain" if plain else "default"],
-                           capture_output=True, text=True)
+        t0 = time.perf_counter()
+        p = subprocess.run([MRCAL_PY, str(scr), str(inp), str(outp)], capture_output=True, text=True)
+        t_sub = time.perf_counter() - t0
         if p.returncode:
             raise RuntimeError(f"mrcal failed: {p.stderr[-2000:]}")
         res = json.loads(outp.read_text())
-    from calib.bundle import rotmat
-    K, dist, ext = {}, {}, {0: (np.eye(3), np.zeros(3))}
-    for c, v in enumerate(res["intrinsics"]):
-        K[c] = np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1.0]])
-        dist[c] = np.array(v[4:9])
-    for c, v in enumerate(res["extrinsics"], start=1):
-        ext[c] = (rotmat(np.array(v[:3])), np.array(v[3:]))
-    res["K"], res["dist"], res["extr"] = K, dist, ext
+    res["subprocess_seconds"] = t_sub
+    for mode, r in res["modes"].items():
+        K, dist, ext = {}, {}, {0: (np.eye(3), np.zeros(3))}
+        for c, v in enumerate(r["intrinsics"]):
+            K[c] = np.array([[v[0], 0, v[2]], [0, v[1], v[3]], [0, 0, 1.0]])
+            dist[c] = np.array(v[4:9])
+        for c, v in enumerate(r["extrinsics"], start=1):
+            ext[c] = (rotmat(np.array(v[:3])), np.array(v[3:]))
+        r["K"], r["dist"], r["extr"] = K, dist, ext
     return res
 
 
@@ -282,7 +350,8 @@ def main(data: Path | None = None) -> dict:
                         "board_poses": len({p for d in dets.values() for p in d}),
                         "views_rejected_by_detector": len(rejected), "detect_seconds": round(t_detect, 2)},
               "ours": {**e_ours, "seconds": t_ours, "ba_seconds": sol.ba.seconds, "peak_mib": mem_ours,
-                       "rms_px_max": max(sol.ba.rms_px.values())},
+                       "rms_px_max": max(sol.ba.rms_px.values()),
+                       "cost_px2": float(np.sum(sol.ba.residuals ** 2)), "iterations": sol.ba.iterations},
               "chained": {**e_ch, "seconds": t_ch, "peak_mib": mem_ch},
               "ratios_chained_over_ours": {k: e_ch[k] / max(e_ours[k], 1e-12)
                                            for k in ("centre_mm_max", "centre_mm_rms", "angle_deg_max",
@@ -296,38 +365,63 @@ def main(data: Path | None = None) -> dict:
         grid = grid_pixels(size, *cfg.uncertainty_grid)
         def vec(K, d):
             return [np.r_[K[c][0, 0], K[c][1, 1], K[c][0, 2], K[c][1, 2], np.asarray(d[c])[:5]] for c in sorted(dets)]
-        others = {"ours": vec(sol.ba.K, sol.ba.dist), "chained": vec(Kc, dc)}
-        for plain in (True, False):
-            mr = run_mrcal(dets, spec, size, Kc, dc, ec, board_w, depth, grid, others, plain=plain)
-            if plain:
-                # The same least-squares problem as ours: no outlier rejection, no regularisation.
-                cm = mr["compare"]["ours"]
-                e_pl = _errors(_rig(ids, size, mr["K"], mr["dist"], mr["extr"]), gt)
-                result["mrcal_plain"] = {
-                    **e_pl, "seconds": mr["seconds"], "rms_px": mr["rms_px"], "outliers": mr["outliers"],
-                    "note": "mrcal.optimize without outlier rejection or regularisation (our problem)",
-                    "uncertainty_px_rms_max": float(max(np.sqrt(np.mean(np.square(u))) for u in mr["uncertainty_px"])),
-                    "ours_diff_px_rms_max": max(cm["diff_px_rms"]),
-                    "ours_diff_px_rms_median": float(np.median(cm["diff_px_rms"])),
-                    "ours_ratio_to_mrcal_uncertainty_max": max(cm["ratio"]),
-                    "ours_ratio_to_mrcal_uncertainty_median": float(np.median(cm["ratio"])),
-                    "cameras_within_mrcal_uncertainty": int(sum(r <= 1.0 for r in cm["ratio"]))}
+        # ours with the Huber loss off (pure L2, from our solution): mrcal plain's problem exactly
+        sol_l2 = solve_rig(dets, obj, {c: size for c in dets}, model=cfg.distortion_model, huber_px=1e12,
+                           outlier_factor=cfg.view_outlier_factor, outlier_px=cfg.outlier_px,
+                           min_views=cfg.min_views, init=sol)
+        result["ours_l2"] = {"note": "our bundle adjustment with the Huber loss off (L2), started from ours",
+                             "cost_px2": float(np.sum(sol_l2.ba.residuals ** 2)), "iterations": sol_l2.ba.iterations,
+                             "ba_seconds": sol_l2.ba.seconds}
+        others = {"ours": vec(sol.ba.K, sol.ba.dist), "ours_l2": vec(sol_l2.ba.K, sol_l2.ba.dist), "chained": vec(Kc, dc)}
+        mres = run_mrcal(dets, spec, size, Kc, dc, ec, board_w, depth, grid, others)
+        modes = mres["modes"]
+        n_huber = int((np.linalg.norm(sol.ba.residuals, axis=1) > cfg.huber_px).sum())
+        result["ours"]["corners_beyond_huber_knee"] = n_huber
+        notes = {"plain": "mrcal.optimize without outlier rejection or regularisation: the same least-squares "
+                          f"problem as ours (our Huber knee {cfg.huber_px:g} px acts on {n_huber} of {n_corners} corners)",
+                 "default": "mrcal.optimize with its defaults (outlier rejection, regularisation)"}
+        for mode, key in (("plain", "mrcal_plain"), ("default", "mrcal")):
+            mr = modes[mode]
+            unc = [float(np.sqrt(np.mean(np.square(u)))) for u in mr["uncertainty_px"]]
+            result[key] = {**_errors(_rig(ids, size, mr["K"], mr["dist"], mr["extr"]), gt),
+                           "seconds": mr["seconds"], "rms_px": mr["rms_px"], "cost_px2": mr["cost_px2"],
+                           "outliers": mr["outliers"], "note": notes[mode],
+                           "uncertainty_px_rms_max": max(unc), "uncertainty_px_rms_median": float(np.median(unc)),
+                           "projection_diff_self_px_max": max(mr["projection_diff_self_px"]),
+                           "implied_fit_self_px_max": max(mr["implied_fit_self_px"])}
+            for name, cm in mr["compare"].items():
+                r = cm["ratio"]
+                result[key][f"{name}_vs"] = {
+                    "diff_px_rms_max": max(cm["diff_px_rms"]), "diff_px_rms_median": float(np.median(cm["diff_px_rms"])),
+                    "ratio_to_uncertainty_max": max(r), "ratio_to_uncertainty_median": float(np.median(r)),
+                    "ratio_to_uncertainty_per_camera": [round(v, 4) for v in r],
+                    "cameras_within_uncertainty": int(sum(v <= 1.0 for v in r)),
+                    "cameras_within_2x_uncertainty": int(sum(v <= 2.0 for v in r)),
+                    "mrcal_projection_diff_ratio_max": max(cm["projection_diff_ratio"]),
+                    "mrcal_projection_diff_ratio_median": float(np.median(cm["projection_diff_ratio"]))}
+        result["mrcal"]["version"] = mres["version"]
+        result["mrcal"]["peak_rss_mib"] = mres["peak_rss_mib"]
+        result["mrcal"]["subprocess_seconds"] = mres["subprocess_seconds"]
+        result["intrinsics_comparison_method"] = (
+            "per camera: RMS over a 24x18 imager grid of the projection difference at the board's median "
+            "distance after the implied rotation+translation between the two cameras' frames "
+            "(mrcal.projection_diff's definition, the transform fitted by Gauss-Newton in pixels over the "
+            "whole grid to convergence), divided by the RMS of the mrcal solution's own projection uncertainty "
+            "(mrcal.projection_uncertainty, rms-stdev) at the same points. '<x>_vs' under 'mrcal_plain' / "
+            "'mrcal': solution x against that mrcal solution. mrcal_projection_diff_ratio_*: the same with "
+            "mrcal.projection_diff's own fit (central disc, random start, loose tolerance), whose diff of a "
+            "model with itself (projection_diff_self_px_max) is several times the uncertainty: not usable "
+            "at this precision")
+        mr = modes["default"]
+        result["ours_vs_mrcal_same_ray"] = intrinsics_vs_mrcal(sol.ba.K, sol.ba.dist, mr, grid, depth)
+        result["chained_vs_mrcal_same_ray"] = intrinsics_vs_mrcal(Kc, dc, mr, grid, depth)
+        result["ours_vs_mrcal_plain_same_ray"] = intrinsics_vs_mrcal(sol.ba.K, sol.ba.dist, modes["plain"], grid, depth)
+        result["same_ray_note"] = (
+            "*_same_ray: the identity transform instead of the implied one (rays of mrcal's intrinsics "
+            "projected by the other's); counts a principal-point shift that a camera rotation undoes, which "
+            "these long lenses barely constrain (ours and ours_l2 differ so on the cameras whose Huber-weighted "
+            "corners move them), so it is not comparable with the rms-stdev uncertainty")
         e_mr = _errors(_rig(ids, size, mr["K"], mr["dist"], mr["extr"]), gt)
-        result["mrcal"] = {**e_mr, "seconds": mr["seconds"], "peak_rss_mib": mr["peak_rss_mib"],
-                           "rms_px": mr["rms_px"], "outliers": mr["outliers"], "version": mr["version"],
-                           "uncertainty_px_rms_max": float(max(np.sqrt(np.mean(np.square(u)))
-                                                               for u in mr["uncertainty_px"]))}
-        for name in ("ours", "chained"):
-            cm = mr["compare"][name]
-            result[f"{name}_vs_mrcal_intrinsics"] = {
-                "method": "mrcal.projection_diff (implied transform fitted) at the board distance, RMS over a 24x18 grid",
-                "diff_px_rms_max": max(cm["diff_px_rms"]), "diff_px_rms_median": float(np.median(cm["diff_px_rms"])),
-                "ratio_to_mrcal_uncertainty_max": max(cm["ratio"]),
-                "ratio_to_mrcal_uncertainty_median": float(np.median(cm["ratio"])),
-                "cameras_within_mrcal_uncertainty": int(sum(r <= 1.0 for r in cm["ratio"])),
-                "cameras_within_2x_mrcal_uncertainty": int(sum(r <= 2.0 for r in cm["ratio"]))}
-            result[f"{name}_vs_mrcal_same_ray"] = (intrinsics_vs_mrcal(sol.ba.K, sol.ba.dist, mr, grid, depth)
-                                                    if name == "ours" else intrinsics_vs_mrcal(Kc, dc, mr, grid, depth))
         from calib.uncertainty import projection_uncertainty_frames
         ours_u = [float(np.sqrt(np.mean(projection_uncertainty_frames(sol.ba, c, size, depth[c], *cfg.uncertainty_grid) ** 2)))
                   for c in sorted(dets)]

@@ -6,12 +6,17 @@ free subset) and a world-to-camera pose (rotation vector, translation mm; camera
 Board corners are known in mm, so the scale is metric.  Observations: ``views``, a
 list of ``(cam, pose, ids (n,), pixels (n, 2))``.
 
-Residual of a corner: ``project(K, dist, T_cam T_pose X) - observed`` (pixels).  The
-Jacobian is analytic: ``cv2.composeRT`` gives the derivatives of the composed pose,
-``cv2.projectPoints`` those of the projection; it is sparse (one camera, one board
-pose per row block).  Solved by Levenberg-Marquardt (Marquardt's diagonal damping) on
-the normal equations with a Huber loss on each corner's residual length (iteratively
-reweighted), after Triggs et al., "Bundle adjustment - a modern synthesis", 2000.
+Residual of a corner: ``project(K, dist, T_cam T_pose X) - observed`` (pixels), OpenCV's
+camera model, evaluated for all corners at once (views padded to the longest, every
+per-corner quantity a contiguous ``(V, M)`` array).  The Jacobian is analytic (the
+rotation derivatives from ``cv2.Rodrigues``) and sparse: one camera, one board pose per
+view, so the normal equations are summed per view (one batched ``(q, 2M) x (2M, q)``
+product) and kept in block form, the board poses eliminated by the Schur complement.
+Solved by Levenberg-Marquardt (Marquardt's diagonal damping, lowered 10x after a step
+whose gain ratio exceeds 0.75) with a Huber loss on each corner's residual length
+(iteratively reweighted), after Triggs et al., "Bundle adjustment - a modern synthesis",
+2000, and Madsen, Nielsen & Tingleff, "Methods for non-linear least squares problems",
+2004 (gain ratio).
 """
 
 from __future__ import annotations
@@ -22,11 +27,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from .intrinsics import MODELS
 
 N_INTR = 9  # fx, fy, cx, cy, k1, k2, p1, p2, k3
+#: LM damping divisor after a step the quadratic model predicted well (gain ratio > 0.75);
+#: 3 otherwise.  With 3 throughout the 24-camera rig took 13 iterations, with 10 it takes 8
+#: to the same optimum (cost equal to 1e-11 relative).
+LM_FAST_DOWN = 10.0
 
 
 @dataclass
@@ -108,83 +116,204 @@ def _extr(L: _Layout, x: np.ndarray, c: int) -> tuple[np.ndarray, np.ndarray]:
     return x[k:k + 3], x[k + 3:k + 6]
 
 
-def _pattern(L: _Layout, views) -> tuple[np.ndarray, np.ndarray]:
-    """Row and column of every Jacobian entry :func:`_evaluate` produces, in its order
-    (they depend on the views and the layout only, so they are built once per solve)."""
-    rows, cols = [], []
-    row0 = 0
-    for (c, p, ids, _) in views:
-        n2 = 2 * len(ids)
-        rr = np.arange(row0, row0 + n2)
-        blocks = [(L.intr0[c], L.nf), (L.pose0[p], 6)]
+class _Obs:
+    """Every observed corner of ``views``, in views padded to ``M`` corners (the most any
+    view has), coordinates first: ``X (V, 3, M)`` board points mm, ``px (V, 2, M)``
+    pixels, ``valid (V, M)`` (False in the padding, which repeats the view's first
+    corner); per view the layout index of its camera ``vcam (V,)`` and board pose
+    ``vpose (V,)``.  ``valid``'s row-major order is the corners' order in ``views``."""
+
+    def __init__(self, L: "_Layout", views, obj_pts: np.ndarray):
+        cam_ix = {c: i for i, c in enumerate(L.cams)}
+        pose_ix = {p: i for i, p in enumerate(L.poses)}
+        n = np.array([len(v[2]) for v in views])
+        self.V, self.N, self.M = len(views), int(n.sum()), int(n.max())
+        self.vcam = np.array([cam_ix[v[0]] for v in views])
+        self.vpose = np.array([pose_ix[v[1]] for v in views])
+        self.valid = np.arange(self.M)[None, :] < n[:, None]
+        obj = np.asarray(obj_pts, np.float64)
+        ids = np.concatenate([v[2] for v in views])
+        X = np.repeat(obj[ids[np.r_[0, np.cumsum(n)[:-1]]]][:, None, :], self.M, axis=1)
+        X[self.valid] = obj[ids]
+        px = np.zeros((self.V, self.M, 2))
+        px[self.valid] = np.concatenate([np.asarray(v[3], np.float64).reshape(-1, 2) for v in views])
+        self.X = np.ascontiguousarray(X.transpose(0, 2, 1))
+        self.px = np.ascontiguousarray(px.transpose(0, 2, 1))
+
+    def flat(self, a: np.ndarray) -> np.ndarray:
+        """``(V, k, M)`` -> ``(N, k)``: one row per corner, in the order of ``views``."""
+        return a.transpose(0, 2, 1)[self.valid]
+
+
+def _rotations(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation matrices ``(k, 3, 3)`` of rotation vectors ``(k, 3)`` and their
+    derivatives ``dR[k, j] = dR / dr_j`` ``(k, 3, 3, 3)`` (OpenCV's Rodrigues)."""
+    R = np.empty((len(r), 3, 3))
+    dR = np.empty((len(r), 3, 3, 3))
+    for i, v in enumerate(r):
+        Ri, Ji = cv2.Rodrigues(v.reshape(3, 1))
+        R[i], dR[i] = Ri, Ji.reshape(3, 3, 3)
+    return R, dR
+
+
+def _unpack(L: "_Layout", x: np.ndarray):
+    """``x`` -> per camera intrinsics ``(C, 9)``, rotation vectors and translations
+    ``(C, 3)`` (the root's zero) and per board pose ``(P, 3)`` each."""
+    C, P = len(L.cams), len(L.poses)
+    intr = np.zeros((C, N_INTR))
+    ex = np.zeros((C, 6))
+    for i, c in enumerate(L.cams):
+        intr[i, L.free] = x[L.intr0[c]:L.intr0[c] + L.nf]
         if c in L.extr0:
-            blocks.append((L.extr0[c], 6))
-        for c0, w in blocks:
-            rows.append(np.repeat(rr, w))
-            cols.append(np.tile(np.arange(c0, c0 + w), n2))
-        row0 += n2
-    return np.concatenate(rows), np.concatenate(cols)
+            ex[i] = x[L.extr0[c]:L.extr0[c] + 6]
+    po = x[L.n - 6 * P:].reshape(P, 6)  # the board poses are the last block, in L.poses order
+    return intr, ex[:, :3], ex[:, 3:], po[:, :3], po[:, 3:]
 
 
-def _evaluate(L: _Layout, x: np.ndarray, views, obj_pts, want_jac: bool, pattern=None):
-    """Residuals (2N,) and, if asked, the sparse Jacobian (2N, n); ``pattern`` is
-    :func:`_pattern`'s output for these views (computed here when not given)."""
-    res = []
-    vals = []
-    intr_cols_local = np.where(L.free)[0]  # which of the 9 intrinsics are unknowns
-    for (c, p, ids, px) in views:
-        K, d = _intr(L, x, c)
-        rc, tc = _extr(L, x, c)
-        k = L.pose0[p]
-        rp, tp = x[k:k + 3], x[k + 3:k + 6]
-        X = obj_pts[ids]
-        out = cv2.composeRT(rp.reshape(3, 1), tp.reshape(3, 1), rc.reshape(3, 1), tc.reshape(3, 1))
-        r3, t3 = out[0], out[1]
-        proj, J = cv2.projectPoints(X, r3, t3, K, d)
-        res.append((proj.reshape(-1, 2) - px).ravel())
-        if want_jac:
-            dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = out[2:]
-            Jr, Jt = J[:, 0:3], J[:, 3:6]
-            vals.append(J[:, 6:15][:, intr_cols_local].ravel())
-            vals.append(np.hstack([Jr @ dr3dr1 + Jt @ dt3dr1, Jr @ dr3dt1 + Jt @ dt3dt1]).ravel())
-            if c in L.extr0:
-                vals.append(np.hstack([Jr @ dr3dr2 + Jt @ dt3dr2, Jr @ dr3dt2 + Jt @ dt3dt2]).ravel())
-    r = np.concatenate(res)
+def _evaluate(L: "_Layout", x: np.ndarray, obs: _Obs, want_jac: bool):
+    """Residuals ``(V, 2, M)`` px (projection - observation; 0 in the padding) and, if
+    asked, the Jacobian ``(V, nf + 12, 2, M)`` of each corner's residual over its camera's
+    free intrinsics, its camera's (rvec, t) (zero for the root) and its board pose's
+    (rvec, t), in that order (the padding's is a real corner's: weight it 0).  OpenCV's
+    model (pinhole, radial k1 k2 k3, tangential p1 p2), vectorised over all corners with
+    every per-corner quantity a contiguous (V, M) array; derivatives analytic."""
+    intr, rc, tc, rp, tp = _unpack(L, x)
+    Rc, dRc = _rotations(rc)
+    Rp, dRp = _rotations(rp)
+    vc, vp = obs.vcam, obs.vpose
+    V, M = obs.valid.shape
+    Rcv = Rc[vc]
+    Y = np.matmul(Rp[vp], obs.X) + tp[vp][:, :, None]                      # world, mm
+    Xc = np.matmul(Rcv, Y) + tc[vc][:, :, None]                             # camera, mm
+    iz = 1.0 / Xc[:, 2]
+    a, b = Xc[:, 0] * iz, Xc[:, 1] * iz
+    fx, fy, cx, cy, k1, k2, p1, p2, k3 = (v[:, None] for v in intr[vc].T)
+    aa, bb, ab = a * a, b * b, a * b
+    r2 = aa + bb
+    rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = a * rad + 2 * p1 * ab + p2 * (r2 + 2 * aa)
+    yd = b * rad + p1 * (r2 + 2 * bb) + 2 * p2 * ab
+    res = np.stack([fx * xd + cx, fy * yd + cy], axis=1) - obs.px
+    res *= obs.valid[:, None, :]
     if not want_jac:
-        return r, None
-    rows, cols = pattern if pattern is not None else _pattern(L, views)
-    J = sp.csr_matrix((np.concatenate(vals), (rows, cols)), shape=(len(r), L.n))
-    return r, J
+        return res, None
+    nf = L.nf
+    J = np.empty((V, nf + 12, 2, M))
+    # d(u, v) / d(fx, fy, cx, cy, k1, k2, p1, p2, k3), the free ones
+    r4 = r2 * r2
+    cols = {0: (xd, 0), 1: (0, yd), 2: (1, 0), 3: (0, 1), 4: (fx * a * r2, fy * b * r2),
+            5: (fx * a * r4, fy * b * r4), 6: (fx * 2 * ab, fy * (r2 + 2 * bb)),
+            7: (fx * (r2 + 2 * aa), fy * 2 * ab), 8: (fx * a * r4 * r2, fy * b * r4 * r2)}
+    for k, j in enumerate(np.where(L.free)[0]):
+        J[:, k, 0], J[:, k, 1] = cols[j]
+    # G = d(u, v) / d Xc through the normalised, distorted coordinates
+    drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+    dxa = fx * (rad + 2 * aa * drad + 2 * p1 * b + 6 * p2 * a) * iz
+    dxb = (2 * ab * drad + 2 * p1 * a + 2 * p2 * b) * iz
+    dyb = fy * (rad + 2 * bb * drad + 6 * p1 * b + 2 * p2 * a) * iz
+    G = ((dxa, fx * dxb, -(dxa * a + fx * dxb * b)), (fy * dxb, dyb, -(fy * dxb * a + dyb * b)))
+    # d Xc / d rc_j = dRc/dr_j Y, d Y / d rp_j = dRp/dr_j X: (V, 9, M), row 3 j + k
+    dRY = np.matmul(dRc[vc].reshape(V, 9, 3), Y)
+    dRX = np.matmul(dRp[vp].reshape(V, 9, 3), obs.X)
+    GR = [[sum(G[i][k] * Rcv[:, k, l, None] for k in range(3)) for l in range(3)] for i in range(2)]
+    for i in range(2):
+        for j in range(3):
+            J[:, nf + j, i] = sum(G[i][k] * dRY[:, 3 * j + k] for k in range(3))
+            J[:, nf + 3 + j, i] = G[i][j]
+            J[:, nf + 6 + j, i] = sum(GR[i][k] * dRX[:, 3 * j + k] for k in range(3))
+            J[:, nf + 9 + j, i] = GR[i][j]
+    if L.root in L.cams:
+        J[vc == L.cams.index(L.root), nf:nf + 6] = 0.0
+    return res, J
+
+
+def _normal(L: "_Layout", obs: _Obs, res: np.ndarray, J: np.ndarray, w: np.ndarray):
+    """Normal equations ``J^T W J`` and ``J^T W r`` (``w (N,)`` per-corner weights) in the
+    block form :class:`_Normal` takes: camera unknowns ``A (m, m)``, camera x pose
+    ``B (m, 6P)``, pose blocks ``(P, 6, 6)``, gradient ``(n,)``.  Summed per view (one
+    camera, one pose: one batched product), then per camera and per pose."""
+    nf = L.nf
+    q = nf + 12
+    sw = np.zeros(obs.valid.shape)
+    sw[obs.valid] = np.sqrt(w)
+    Jw = (J * sw[:, None, None, :]).reshape(obs.V, q, 2 * obs.M)
+    rw = (res * sw[:, None, :]).reshape(obs.V, 2 * obs.M, 1)
+    Hv = np.matmul(Jw, Jw.transpose(0, 2, 1))                               # (V, q, q)
+    gv = np.matmul(Jw, rw)[:, :, 0]                                         # (V, q)
+    C, P = len(L.cams), len(L.poses)
+    nc = nf + 6
+    Hc = np.zeros((C, nc, nc))
+    np.add.at(Hc, obs.vcam, Hv[:, :nc, :nc])
+    Dd = np.zeros((P, 6, 6))
+    np.add.at(Dd, obs.vpose, Hv[:, nc:, nc:])
+    gc = np.zeros((C, nc))
+    np.add.at(gc, obs.vcam, gv[:, :nc])
+    gp = np.zeros((P, 6))
+    np.add.at(gp, obs.vpose, gv[:, nc:])
+    m = L.n - 6 * P
+    # each camera's columns; the root's (rvec, t) go to a sink row/column m, dropped
+    ix = np.array([np.r_[L.intr0[c]:L.intr0[c] + nf, (L.extr0[c] + np.arange(6)) if c in L.extr0 else np.full(6, m)]
+                   for c in L.cams])                                         # (C, nc)
+    A = np.zeros((m + 1, m + 1))
+    A[ix[:, :, None], ix[:, None, :]] += Hc
+    B = np.zeros((m + 1, 6 * P))
+    pc = 6 * obs.vpose[:, None] + np.arange(6)[None, :]                       # (V, 6) pose columns in B
+    np.add.at(B, (ix[obs.vcam][:, :, None], pc[:, None, :]), Hv[:, :nc, nc:])
+    gA = np.zeros(m + 1)
+    np.add.at(gA, ix, gc)
+    return A[:m, :m], B[:m], Dd, np.r_[gA[:m], gp.ravel()]
+
+
+def _sparse_jacobian(L: "_Layout", obs: _Obs, J: np.ndarray) -> sp.csr_matrix:
+    """:func:`_evaluate`'s Jacobian as the sparse ``(2N, n)`` matrix, rows (corner, u/v)
+    in the order of ``views`` (for checks)."""
+    nf = L.nf
+    Jn = J.transpose(0, 3, 2, 1)[obs.valid]                                 # (N, 2, q)
+    ci = np.broadcast_to(obs.vcam[:, None], obs.valid.shape)[obs.valid]
+    pi = np.broadcast_to(obs.vpose[:, None], obs.valid.shape)[obs.valid]
+    intr0 = np.array([L.intr0[c] for c in L.cams])
+    extr0 = np.array([L.extr0.get(c, -1) for c in L.cams])
+    pose0 = np.array([L.pose0[p] for p in L.poses])
+    rr = np.arange(2 * obs.N).reshape(obs.N, 2)
+    rows, cols, vals = [], [], []
+    for k0, c0, width in ((0, intr0[ci], nf), (nf, extr0[ci], 6), (nf + 6, pose0[pi], 6)):
+        keep = c0 >= 0
+        rows.append(np.repeat(rr[keep][:, :, None], width, axis=2).ravel())
+        cols.append(np.broadcast_to((c0[keep][:, None] + np.arange(width))[:, None, :],
+                                    (int(keep.sum()), 2, width)).ravel())
+        vals.append(Jn[keep][:, :, k0:k0 + width].ravel())
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(2 * obs.N, L.n))
 
 
 def _huber_weights(r: np.ndarray, delta: float) -> tuple[np.ndarray, float]:
-    """Per-coordinate IRLS weights from each corner's residual length; robust cost."""
-    e = np.sqrt(r[0::2] ** 2 + r[1::2] ** 2)
+    """Per-corner IRLS weights ``(N,)`` from each corner's residual length (``r (N, 2)``)
+    and the robust cost."""
+    e = np.sqrt(np.sum(r * r, axis=1))
     w = np.where(e <= delta, 1.0, delta / np.maximum(e, 1e-300))
     cost = np.where(e <= delta, e * e, 2 * delta * e - delta * delta).sum()
-    return np.repeat(w, 2), float(cost)
+    return w, float(cost)
 
 
 class _Normal:
-    """The normal matrix ``H = J^T W J`` (sparse) split at column ``m``: cameras' unknowns
-    before, board poses' after.  Each residual involves one board pose, so the pose part
-    is block diagonal (6 x 6 per pose): ``A`` (m, m) and ``B`` (m, 6P) are kept dense,
-    the pose blocks as ``(P, 6, 6)``; the full ``(n, n)`` matrix is never formed."""
+    """The normal matrix ``H = J^T W J`` split at column ``m``: cameras' unknowns before,
+    board poses' after.  Each residual involves one board pose, so the pose part is block
+    diagonal (6 x 6 per pose): ``A`` (m, m) and ``B`` (m, 6P) are dense, the pose blocks
+    ``(P, 6, 6)``; the full ``(n, n)`` matrix is never formed."""
 
-    def __init__(self, H: sp.spmatrix, m: int):
-        H = sp.csr_matrix(H)
-        self.m, self.n = m, H.shape[0]
-        self.P = (self.n - m) // 6
-        self.diag = H.diagonal()
+    def __init__(self, A: np.ndarray, B: np.ndarray, Dd: np.ndarray):
+        self.m = len(A)
+        self.P = len(Dd)
+        self.n = self.m + 6 * self.P
+        self.diag = np.r_[np.diag(A), np.einsum("pii->pi", Dd).ravel()]
         # Jacobi scaling (unit diagonal): the unknowns' units differ by ~1e15 in H
         # (pixels of focal length against k3), which an unscaled inverse does not survive
         self.s = 1.0 / np.sqrt(np.maximum(self.diag, 1e-300))
-        Hs = sp.diags(self.s) @ H @ sp.diags(self.s)
-        self.A = Hs[:m, :m].toarray()
-        self.B = Hs[:m, m:].toarray()
-        Dc = sp.coo_matrix(Hs[m:, m:])
-        self.Dd = np.zeros((self.P, 6, 6))
-        np.add.at(self.Dd, (Dc.row // 6, Dc.row % 6, Dc.col % 6), Dc.data)
+        sA, sD = self.s[:self.m], self.s[self.m:]
+        self.A = sA[:, None] * A * sA[None, :]
+        self.B = sA[:, None] * B * sD[None, :]
+        sDp = sD.reshape(self.P, 6)
+        self.Dd = sDp[:, :, None] * Dd * sDp[:, None, :]
 
     def _parts(self, damp: np.ndarray | None):
         """Schur complement ``S``, pose blocks' inverses and ``B D^-1``, all scaled."""
@@ -259,24 +388,25 @@ class Covariance:
         return np.einsum("nik,njk->nij", UC, U) + np.einsum("nipb,njpb->nij", T, JD4)
 
 
-def _lm(L, x, views, obj_pts, mask, huber_px, max_iter, tol, pattern):
+def _lm(L, x, obs, mask, huber_px, max_iter, tol):
+    """Levenberg-Marquardt on the Huber cost of the corners with ``mask`` (N,) 1; returns
+    the solution, its residuals (N, 2), the weights and the normal matrix there."""
     lam = 1e-3
-    m = L.n - 6 * len(L.poses)  # cameras' unknowns first, then the board poses'
-    r, J = _evaluate(L, x, views, obj_pts, True, pattern)
-    w, cost = _huber_weights(r * mask, huber_px)
+    rpad, J = _evaluate(L, x, obs, True)
+    r = obs.flat(rpad)
+    w, cost = _huber_weights(r * mask[:, None], huber_px)
     w = w * mask
     it = 0
     for it in range(1, max_iter + 1):
-        Jw = sp.diags(w) @ J
-        N = _Normal(J.T @ Jw, m)
-        g = J.T @ (w * r)
+        A, B, Dd, g = _normal(L, obs, rpad, J, w)
+        N = _Normal(A, B, Dd)
         D = np.maximum(N.diag, 1e-9 * max(N.diag.max(), 1.0))
         improved = False
         for _ in range(12):
             dx = N.solve(-g, lam * D)
             xn = x + dx
-            rn, _ = _evaluate(L, xn, views, obj_pts, False)
-            _, cn = _huber_weights(rn * mask, huber_px)
+            rn = obs.flat(_evaluate(L, xn, obs, False)[0])
+            _, cn = _huber_weights(rn * mask[:, None], huber_px)
             if np.isfinite(cn) and cn < cost:
                 improved = True
                 break
@@ -284,14 +414,21 @@ def _lm(L, x, views, obj_pts, mask, huber_px, max_iter, tol, pattern):
         if not improved:
             break
         rel = (cost - cn) / max(cost, 1e-300)
+        # gain ratio: actual over predicted decrease of the (IRLS-weighted) quadratic model,
+        # F - L(dx) = lam dx^T D dx - g^T dx; where the model is good the damping goes
+        # down fast (the k1/k2/k3 valley needs lam ~1e-7 of the scaled diagonal)
+        pred = float(lam * dx @ (D * dx) - g @ dx)
+        rho = (cost - cn) / pred if pred > 0 else 0.0
         x = xn
-        lam = max(lam / 3.0, 1e-9)
-        r, J = _evaluate(L, x, views, obj_pts, True, pattern)
-        w, cost = _huber_weights(r * mask, huber_px)
+        lam = max(lam / (LM_FAST_DOWN if rho > 0.75 else 3.0), 1e-9)
+        rpad, J = _evaluate(L, x, obs, True)
+        r = obs.flat(rpad)
+        w, cost = _huber_weights(r * mask[:, None], huber_px)
         w = w * mask
         if rel < tol or np.max(np.abs(dx)) < 1e-12:
             break
-    return x, r, J, w, it
+    A, B, Dd, _ = _normal(L, obs, rpad, J, w)
+    return x, r, w, _Normal(A, B, Dd), it
 
 
 def bundle_adjust(views: list[tuple[int, int, np.ndarray, np.ndarray]], obj_pts: np.ndarray,
@@ -302,6 +439,17 @@ def bundle_adjust(views: list[tuple[int, int, np.ndarray, np.ndarray]], obj_pts:
     ``board0[p] = (R, t)`` world-from-board).  Corners whose residual exceeds
     ``max(outlier_px, outlier_sigmas x robust sigma)`` after a first solve are dropped
     and the problem solved again."""
+    from threadpoolctl import threadpool_limits  # noqa: PLC0415
+
+    # One BLAS thread: the products are small (q x q per view, (m, m) Schur complement),
+    # and a busy second core makes threaded BLAS spin (an eigh 80x slower measured).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _bundle_adjust(views, obj_pts, K0, dist0, extr0, board0, model, root, huber_px,
+                              outlier_px, outlier_sigmas, max_iter, tol)
+
+
+def _bundle_adjust(views, obj_pts, K0, dist0, extr0, board0, model, root, huber_px, outlier_px,
+                   outlier_sigmas, max_iter, tol) -> BAResult:
     t0 = time.perf_counter()
     cams = sorted({v[0] for v in views})
     poses = sorted({v[1] for v in views})
@@ -312,11 +460,10 @@ def bundle_adjust(views: list[tuple[int, int, np.ndarray, np.ndarray]], obj_pts:
     ptv = {p: np.asarray(board0[p][1], np.float64) for p in poses}
     dist0 = {c: np.where(np.r_[MODELS[model]], np.asarray(dist0[c], np.float64)[:5], 0.0) for c in cams}
     x = _pack(L, K0, dist0, rv, tv, prv, ptv)
-    n_obs = sum(len(v[2]) for v in views)
-    mask = np.ones(2 * n_obs)
-    pattern = _pattern(L, views)
-    x, r, J, w, it1 = _lm(L, x, views, obj_pts, mask, huber_px, max_iter, tol, pattern)
-    e = np.sqrt(r[0::2] ** 2 + r[1::2] ** 2)
+    obs = _Obs(L, views, obj_pts)
+    mask = np.ones(obs.N)
+    x, r, w, N, it1 = _lm(L, x, obs, mask, huber_px, max_iter, tol)
+    e = np.sqrt(np.sum(r * r, axis=1))
     sigma_rob = 1.4826 * np.median(e) / np.sqrt(np.log(4.0))  # median of a 2-D Rayleigh
     limit = max(outlier_px, outlier_sigmas * sigma_rob)
     inlier = e <= limit
@@ -334,18 +481,17 @@ def bundle_adjust(views: list[tuple[int, int, np.ndarray, np.ndarray]], obj_pts:
         start += len(ids)
     it2 = 0
     if not inlier.all():
-        mask = np.repeat(inlier.astype(np.float64), 2)
-        x, r, J, w, it2 = _lm(L, x, views, obj_pts, mask, huber_px, max_iter, tol, pattern)
+        mask = inlier.astype(np.float64)
+        x, r, w, N, it2 = _lm(L, x, obs, mask, huber_px, max_iter, tol)
     # Covariance at the optimum: sigma^2 (J^T W J)^-1 (Gauss-Newton approximation).
-    N = _Normal(J.T @ (sp.diags(w) @ J), L.n - 6 * len(L.poses))
-    dof = max(int(mask.sum()) - L.n, 1)
-    sigma2 = float(np.sum(w * r * r) / dof)
+    dof = max(2 * int(mask.sum()) - L.n, 1)
+    sigma2 = float(np.sum(w[:, None] * r * r) / dof)
     cov = N.inverse(sigma2)
 
     obs_cam = np.concatenate([np.full(len(v[2]), v[0]) for v in views])
     obs_pose = np.concatenate([np.full(len(v[2]), v[1]) for v in views])
     obs_px = np.concatenate([v[3] for v in views])
-    res2 = r.reshape(-1, 2)
+    res2 = r
     out_K, out_d, out_R, out_t, rms, cov_i, cov_e = {}, {}, {}, {}, {}, {}, {}
     fidx = np.where(L.free)[0]
     for c in cams:

@@ -9,6 +9,7 @@ and the list of rejected views with reasons).
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,14 +52,24 @@ def solve_rig(dets: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]], obj_pts
     rejected: list[tuple[int, int, str]] = []
     fits: dict[int, IntrinsicsFit] = {}
     poses_cam: dict[int, dict] = {}
-    for c in cams:
+
+    def one(c):
         keys = sorted(dets[c])
         try:
-            fit = calibrate_intrinsics([obj_pts[dets[c][p][0]] for p in keys],
-                                       [dets[c][p][1] for p in keys], sizes[c], model=model,
-                                       outlier_factor=outlier_factor, min_views=min_views)
+            return calibrate_intrinsics([obj_pts[dets[c][p][0]] for p in keys],
+                                        [dets[c][p][1] for p in keys], sizes[c], model=model,
+                                        outlier_factor=outlier_factor, min_views=min_views)
         except ValueError as exc:
-            raise CameraFailed(c, str(exc)) from None
+            return CameraFailed(c, str(exc))
+
+    # cameras on two threads (OpenCV releases the GIL); each camera's fit is independent
+    # and the first failure is raised in camera order, so nothing depends on the threads
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        results = list(pool.map(one, cams))
+    for c, fit in zip(cams, results):
+        if isinstance(fit, CameraFailed):
+            raise fit
+        keys = sorted(dets[c])
         fits[c] = fit
         for i, why in fit.rejected.items():
             rejected.append((c, keys[i], why))

@@ -1,8 +1,10 @@
 """Bundle adjustment and rig solving on pure-math synthetic observations (tests/calib/simrig.py):
 exactness without noise, accuracy consistent with the reported covariance with noise,
-the analytic Jacobian against finite differences, outlier handling, the gauge and scale,
-and disconnected cameras."""
+the vectorised projection against OpenCV's, the analytic Jacobian against finite
+differences and the per-view normal equations against J^T W J, outlier handling, the
+gauge and scale, and disconnected cameras."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -32,7 +34,7 @@ def solved_rig(cams, sol):
     return as_rig(cams, sol.ba.K, sol.ba.dist, {c: (sol.ba.R[c], sol.ba.t[c]) for c in cams})
 
 
-def test_jacobian_matches_finite_differences():
+def _small_problem():
     cams = make_rig(3, seed=4)
     dets, board = make_observations(cams, OBJ, n_poses=8, seed=5)
     # Express everything in camera 0's frame (the solver's gauge: camera 0 fixed at I, 0).
@@ -45,16 +47,53 @@ def test_jacobian_matches_finite_differences():
     x = B._pack(L, {c: cams[c]["K"] for c in cams}, {c: cams[c]["dist"] for c in cams},
                 {c: B.rodrigues(cams[c]["R"]) + 0.01 for c in cams}, {c: cams[c]["t"] for c in cams},
                 {p: B.rodrigues(board[p][0]) for p in board}, {p: board[p][1] for p in board})
-    _, J = B._evaluate(L, x, views, OBJ, True)
-    J = J.toarray()
+    return L, x, views, B._Obs(L, views, OBJ)
+
+
+def test_residuals_match_opencv_projection():
+    """The vectorised projection (calib.bundle._evaluate) is OpenCV's: residuals equal
+    cv2.projectPoints of the composed pose minus the observations to 1e-9 px."""
+    L, x, views, obs = _small_problem()
+    r = obs.flat(B._evaluate(L, x, obs, False)[0])
+    ref = []
+    for (c, p, ids, px) in views:
+        K, d = B._intr(L, x, c)
+        rc, tc = B._extr(L, x, c)
+        k = L.pose0[p]
+        r3, t3 = cv2.composeRT(x[k:k + 3], x[k + 3:k + 6], rc, tc)[:2]
+        ref.append(cv2.projectPoints(OBJ[ids], r3, t3, K, d)[0].reshape(-1, 2) - px)
+    assert np.abs(r - np.concatenate(ref)).max() < 1e-9
+
+
+def test_jacobian_matches_finite_differences():
+    """Analytic Jacobian blocks against central differences (40 random unknowns), and the
+    block normal equations (calib.bundle._normal) equal J^T W J, J^T W r of the sparse
+    Jacobian with random per-corner weights to 1e-10 relative."""
+    L, x, views, obs = _small_problem()
+    rpad, Jpad = B._evaluate(L, x, obs, True)
+    r = obs.flat(rpad)
+    Jsp = B._sparse_jacobian(L, obs, Jpad)
+    J = Jsp.toarray()
     rng = np.random.default_rng(0)
     for k in rng.choice(L.n, 40, replace=False):
         h = 1e-6 * max(1.0, abs(x[k]))
         xp, xm = x.copy(), x.copy()
         xp[k] += h
         xm[k] -= h
-        fd = (B._evaluate(L, xp, views, OBJ, False)[0] - B._evaluate(L, xm, views, OBJ, False)[0]) / (2 * h)
+        fd = (B._evaluate(L, xp, obs, False)[0] - B._evaluate(L, xm, obs, False)[0]).transpose(0, 2, 1)[obs.valid].ravel() / (2 * h)
         assert np.abs(J[:, k] - fd).max() <= 1e-4 * max(1.0, np.abs(fd).max()), k
+    w = rng.uniform(0.2, 1.0, obs.N)
+    A, Bm, Dd, g = B._normal(L, obs, rpad, Jpad, w)
+    H = J.T @ (np.repeat(w, 2)[:, None] * J)
+    m = len(A)
+    scale = np.abs(H).max()
+    assert np.abs(A - H[:m, :m]).max() <= 1e-10 * scale
+    assert np.abs(Bm - H[:m, m:]).max() <= 1e-10 * scale
+    for p in range(len(Dd)):
+        assert np.abs(Dd[p] - H[m + 6 * p:m + 6 * p + 6, m + 6 * p:m + 6 * p + 6]).max() <= 1e-10 * scale
+    assert np.count_nonzero(np.abs(H[m:, m:]) > 0) == np.count_nonzero(Dd)  # block diagonal
+    gr = J.T @ (np.repeat(w, 2) * r.ravel())
+    assert np.abs(g - gr).max() <= 1e-10 * np.abs(gr).max()
 
 
 def test_noise_free_rig_is_recovered_exactly():
@@ -138,7 +177,6 @@ def test_disconnected_cameras_are_named():
     assert exc.value.cams == [2, 3]
 
 
-@pytest.mark.slow
 def test_frames_projection_uncertainty_matches_monte_carlo():
     """calib.uncertainty.projection_uncertainty_frames (mrcal's definition: a point fixed
     relative to the observed board poses) predicts the spread of that point's projection
