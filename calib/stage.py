@@ -35,7 +35,7 @@ from .solve import CameraFailed, DisconnectedCameras, RigSolution, solve_rig
 from .targets import BoardSpec, detect
 from .uncertainty import projection_difference_implied, projection_uncertainty_frames
 
-VERSION = "3"  # 3: rig in the session's world frame when session.json has one
+VERSION = "4"  # 4: batched BA (same optimum to 1e-11 relative), refit after a last-round view rejection; 3: rig in the session's world frame when session.json has one
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")
 
 
