@@ -94,11 +94,7 @@ def seam_samples(faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray, resol
         rep = per_edge
     fa, fb = np.repeat(fid[e1], rep), np.repeat(fid[e2], rep)
     if owner is not None:
-        if not hasattr(owner, "owner_at"):
-            owner = np.asarray(owner)
-        if _owner_size(owner) != resolution:
-            raise ValueError(f"seam_samples: owner must be ({resolution}, {resolution}), got "
-                             f"{getattr(owner, 'shape', _owner_size(owner))}")
+        owner = _owner_lookup(owner, resolution, "seam_samples")
         ok = _owned(ua, fa, owner, face_uvs) & _owned(ub, fb, owner, face_uvs)
         ua, ub, fa, fb = ua[ok], ub[ok], fa[ok], fb[ok]
     if return_faces:
@@ -106,17 +102,29 @@ def seam_samples(faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray, resol
     return ua, ub
 
 
-def _owner_size(owner) -> int:
-    return int(owner.resolution) if hasattr(owner, "owner_at") else int(owner.shape[0])
+def _owner_lookup(owner, resolution: int, where: str):
+    """``owner`` (an ``(R, R)`` triangle-id image or a texel map) as ``(R, lookup)``,
+    ``lookup(rows, cols)`` giving the triangle ids there; checks ``R == resolution``."""
+    if hasattr(owner, "owner_at"):
+        R, lookup = int(owner.resolution), owner.owner_at
+    else:
+        img = np.asarray(owner)
+        square = img.ndim == 2 and img.shape[0] == img.shape[1]
+        R = int(img.shape[0]) if square else -1
+        lookup = lambda rows, cols: img[rows, cols]  # noqa: E731
+    if R != resolution:
+        raise ValueError(f"{where}: owner must be ({resolution}, {resolution}), got "
+                         f"{getattr(owner, 'shape', R)}")
+    return R, lookup
 
 
 def _owned(u: np.ndarray, f: np.ndarray, owner, face_uvs: np.ndarray) -> np.ndarray:
     """True where the texel nearest to UV ``u`` belongs to triangle ``f`` or to a triangle
-    sharing a UV corner with it (same island, not an overlapping one)."""
-    R = _owner_size(owner)
+    sharing a UV corner with it (same island, not an overlapping one); ``owner`` as
+    :func:`_owner_lookup` returns it."""
+    R, lookup = owner
     px = np.clip(np.rint(uv_to_pixel(u, R, R)).astype(np.int64), 0, R - 1)
-    own = (owner.owner_at(px[:, 1], px[:, 0]) if hasattr(owner, "owner_at")
-           else owner[px[:, 1], px[:, 0]])
+    own = lookup(px[:, 1], px[:, 0])
     mine = face_uvs[f]
     theirs = face_uvs[np.maximum(own, 0)]
     return (own >= 0) & (mine[:, :, None] == theirs[:, None, :]).any(axis=(1, 2))
@@ -156,29 +164,18 @@ def interior_step(texture: np.ndarray, inside: np.ndarray, channels_first: bool 
     planes = t if channels_first else np.moveaxis(t, 2, 0)
     inside = np.asarray(inside, bool)
     C, H, W = planes.shape
-    if row_stride > 1:
-        rows = np.arange(0, H - 1, int(row_stride))
-        a, b = planes[:, rows].astype(np.float32), planes[:, rows + 1].astype(np.float32)
-        ma, mb = inside[rows], inside[rows + 1]
+    rows = np.arange(0, H, max(1, int(row_stride)))  # each with its horizontal pairs and the one below
+    total, count = 0.0, 0
+    per = max(1, _STRIP_TEXELS // max(W, 1))
+    for i in range(0, len(rows), per):
+        r = rows[i:i + per]
+        below = np.minimum(r + 1, H - 1)
+        a, b = planes[:, r].astype(np.float32), planes[:, below].astype(np.float32)
+        ma = inside[r]
         mh = ma[:, 1:] & ma[:, :-1]
-        mv = ma & mb
+        mv = ma & inside[below] & (r < H - 1)[:, None]
         dh = sum(np.abs(np.diff(a[c], axis=1)) for c in range(C)) / C
         dv = sum(np.abs(a[c] - b[c]) for c in range(C)) / C
-        count = int(mh.sum()) + int(mv.sum())
-        total = float(dh[mh].sum(dtype=np.float64)) + float(dv[mv].sum(dtype=np.float64))
-        return total / count if count else float("nan")
-    total, count = 0.0, 0
-    step = max(1, _STRIP_TEXELS // max(W, 1))
-    for r0 in range(0, H, step):
-        r1 = min(H, r0 + step + 1)  # one row of overlap for the vertical pairs
-        blk = planes[:, r0:r1].astype(np.float32)
-        m = inside[r0:r1]
-        mh = m[:, 1:] & m[:, :-1]
-        mv = m[1:] & m[:-1]
-        dh = sum(np.abs(np.diff(blk[c], axis=1)) for c in range(C)) / C
-        dv = sum(np.abs(np.diff(blk[c], axis=0)) for c in range(C)) / C
-        if r1 < H:  # the overlap row's horizontal pairs belong to the next strip
-            mh[-1] = False
         total += float(dh[mh].sum(dtype=np.float64)) + float(dv[mv].sum(dtype=np.float64))
         count += int(mh.sum()) + int(mv.sum())
     return total / count if count else float("nan")
@@ -262,9 +259,7 @@ def seam_ratio(texture: np.ndarray, faces: np.ndarray, face_uvs: np.ndarray, uvs
     a0, b0, fa, fb = seam_samples(faces, face_uvs, uvs, R, inset=0.5, **kw)
     a1, b1, _, _ = seam_samples(faces, face_uvs, uvs, R, inset=1.5, **kw)
     if owner is not None:
-        if _owner_size(owner) != R:
-            raise ValueError(f"seam_ratio: owner must be ({R}, {R}), got "
-                             f"{getattr(owner, 'shape', _owner_size(owner))}")
+        owner = _owner_lookup(owner, R, "seam_ratio")
         fu = np.asarray(face_uvs, np.int64)
         keep = (_owned(a0, fa, owner, fu) & _owned(b0, fb, owner, fu)
                 & _owned(a1, fa, owner, fu) & _owned(b1, fb, owner, fu))

@@ -46,7 +46,7 @@ from capture_pipeline.texel_map import TexelMap, get_texel_map, stored_digest
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps
 
-VERSION = "11"  # 11: previews through the 16-bit sRGB table; 10: default geometry grid = half the texture (up to 1024), alpha 0 where the nearest grid texel is unseen; 9: each view's high band minus its own low band interpolated from the geometry grid; 8: QA interior step from every (R / 1024)-th row above 1K; 7: compiled kernels (numba)
+VERSION = "12"  # 12: QA interior step summed strip by strip at every resolution; 11: previews through the 16-bit sRGB table; 10: default geometry grid = half the texture (up to 1024), alpha 0 where the nearest grid texel is unseen; 9: each view's high band minus its own low band interpolated from the geometry grid; 8: QA interior step from every (R / 1024)-th row above 1K; 7: compiled kernels (numba)
 
 
 @dataclass(frozen=True)
@@ -586,23 +586,50 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     res = Result(schema="texture")
     S = min(cfg.stats_size, cfg.resolution)
     stats, doms = [], []
-    sums: list = [None, None]
+    fsum = fsq = None
     timings = []
     store = getattr(inputs["meshes"], "store", None)
     t0 = time.perf_counter()
     tm, gm = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
     res.timing("texel_map", time.perf_counter() - t0)  # build, or read from the store
     P = min(cfg.preview_size, cfg.resolution)
-    island = island_mask(tm, P, layout=_layout(tm, gm)) if cfg.write_preview else None
+    lay = _layout(tm, gm)
+    island = island_mask(tm, P, layout=lay) if cfg.write_preview else None
     first, last = frame_range(inputs, cfg)
     qa = min(max(cfg.qa_frame, first), last - 1)
+    # the EXR is compressed on OpenEXR's threads (without the GIL) while this thread
+    # makes the preview, the stats and the QA measures from the same planes
     encoder = ThreadPoolExecutor(max_workers=1)
     try:
-        _texture_frames(res, frames, reader, cams, ms, cfg, store, tm, gm, island, P, S, qa,
-                        encoder, stats, doms, timings, sums)
+        for f in progress.track(frames, f"texture frames {frames.start}-{frames.stop - 1}"):
+            avail = [c for c in cams if reader.available(c.id, f)]
+            if not avail:
+                raise InputError(f"frame {f}: no camera has this frame")
+            ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail,
+                               lambda cid, f=f: reader.read_raw(cid, f, bgr=True), cfg, store,
+                               decode_table=reader.decode_table, bgr=True)
+            t0 = time.perf_counter()
+            exr = encoder.submit(encode_exr, ft.planes) if cfg.write_exr else None
+            png = preview_png(downsample(ft.planes, P), island) if cfg.write_preview else None
+            st, dom = _grid_stats(ft, S)
+            # dominant ids index the chunk's available cameras; remap to the rig camera order
+            remap = np.array([cams.index(c) for c in avail] + [-1], dtype=np.int8)
+            doms.append(remap[dom.astype(np.int64)])
+            stats.append(st)
+            small = downsample(ft.planes[:3], S).astype(np.float64)
+            fsum = small if fsum is None else fsum + small
+            fsq = small ** 2 if fsq is None else fsq + small ** 2
+            if f == qa:  # the QA frame's full-resolution measures, while it is in memory
+                _qa_frame(res, ft.planes, tm, lay.inside.view(bool), ms, f)
+            if exr is not None:
+                res.file(f"textures/{f:06d}.exr", exr.result(), media_type="image/x-exr")
+            if png is not None:
+                res.file(f"previews/{f:06d}.png", png, media_type="image/png")
+            ft.timings["encode"] = time.perf_counter() - t0  # with previews, stats and QA
+            timings.append({"frame": f, **{k: round(v, 4) for k, v in ft.timings.items()}})
+            del ft, exr  # the planes (1 GB at 8K) go before the next frame's are made
     finally:
         encoder.shutdown(wait=True)
-    fsum, fsq = sums
     start = frames.start
     res.array(f"stats/{start:06d}.npy", np.stack(stats), units="views, weight, coverage")
     res.array(f"dominant/{start:06d}.npy", np.stack(doms), units="camera index")
@@ -615,43 +642,6 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
                 res.timing(k, v)
     res.attrs = {"cameras": [c.id for c in cams]}
     return res
-
-
-def _texture_frames(res: Result, frames: range, reader, cams, ms: "MeshSequence", cfg: Config,
-                    store, tm: TexelMap, gm: TexelMap, island, P: int, S: int, qa: int, encoder,
-                    stats: list, doms: list, timings: list, sums: list) -> None:
-    """The chunk's frames, one after the other: texture, EXR (on ``encoder``), preview,
-    stats, flicker sums (``sums = [sum, sum of squares]``) and the QA frame's measures."""
-    for f in progress.track(frames, f"texture frames {frames.start}-{frames.stop - 1}"):
-        avail = [c for c in cams if reader.available(c.id, f)]
-        if not avail:
-            raise InputError(f"frame {f}: no camera has this frame")
-        ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail,
-                           lambda cid, f=f: reader.read_raw(cid, f, bgr=True), cfg, store,
-                           decode_table=reader.decode_table, bgr=True)
-        t0 = time.perf_counter()
-        # the EXR is compressed on OpenEXR's threads (without the GIL) while this thread
-        # makes the preview, the stats and the QA measures from the same planes
-        exr = encoder.submit(encode_exr, ft.planes) if cfg.write_exr else None
-        png = preview_png(downsample(ft.planes, P), island) if cfg.write_preview else None
-        st, dom = _grid_stats(ft, S)
-        # dominant ids index the chunk's available cameras; remap to the rig camera order
-        remap = np.array([cams.index(c) for c in avail] + [-1], dtype=np.int8)
-        doms.append(remap[dom.astype(np.int64)])
-        stats.append(st)
-        small = downsample(ft.planes[:3], S).astype(np.float64)
-        sums[0] = small if sums[0] is None else sums[0] + small
-        sums[1] = small ** 2 if sums[1] is None else sums[1] + small ** 2
-        if f == qa:  # the QA frame's full-resolution measures, while it is in memory
-            _qa_frame(res, ft.planes, tm, _layout(tm, gm).inside.view(bool), ms, f)
-        if exr is not None:
-            res.file(f"textures/{f:06d}.exr", exr.result(), media_type="image/x-exr")
-        if png is not None:
-            res.file(f"previews/{f:06d}.png", png, media_type="image/png")
-        ft_timings = ft.timings
-        del ft
-        ft_timings["encode"] = time.perf_counter() - t0  # with previews, stats and QA
-        timings.append({"frame": f, **{k: round(v, 4) for k, v in ft_timings.items()}})
 
 
 def _qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
@@ -744,7 +734,7 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
                    caption=f"100% crop ({name}) of frame {qa}")
     if exr is not None:  # ground truth given: compare at full resolution
         tex = decode_image(exr, ".exr", f"textures/{qa:06d}.exr")
-        _gt_qa(res, inputs["gt_textures"], qa, tex, qa_stats, tm.scatter(tm.inside, fill=False))
+        _gt_qa(res, inputs["gt_textures"], qa, tex, qa_stats, _layout(tm, gm).inside.view(bool))
     return res
 
 

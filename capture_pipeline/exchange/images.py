@@ -13,6 +13,7 @@ toe below 0.0031308 / 0.04045).
 
 from __future__ import annotations
 
+import functools
 import io
 import os
 import sys
@@ -56,17 +57,17 @@ def to_srgb8(linear: np.ndarray) -> np.ndarray:
     return np.rint(srgb_encode(linear) * 255.0).astype(np.uint8)
 
 
-_SRGB8_OF_16: list = []
+@functools.cache
+def _srgb8_of_16() -> np.ndarray:
+    return to_srgb8(np.arange(65536, dtype=np.float64) / 65535.0)
 
 
 def to_srgb8_fast(linear: np.ndarray) -> np.ndarray:
     """:func:`to_srgb8` through a table of the 65536 16-bit linear levels (4x faster, for
     previews): a value within half a 16-bit step of a code boundary may round to the
     neighbouring code (about 0.4% of uniformly random values, never more than 1 off)."""
-    if not _SRGB8_OF_16:
-        _SRGB8_OF_16.append(to_srgb8(np.arange(65536, dtype=np.float64) / 65535.0))
     q = np.rint(np.clip(np.asarray(linear, np.float32), 0.0, 1.0) * np.float32(65535.0))
-    return _SRGB8_OF_16[0][q.astype(np.uint16)]
+    return _srgb8_of_16()[q.astype(np.uint16)]
 
 
 # ---------------------------------------------------------------- channel order

@@ -112,6 +112,13 @@ def test_interior_step_strips_and_planes_equal_the_plain_formula(monkeypatch):
     assert S.interior_step(t, m) == pytest.approx(ref, rel=1e-6)
     monkeypatch.setattr(S, "_STRIP_TEXELS", 257 * 7)  # strips of 7 rows
     assert S.interior_step(t, m) == pytest.approx(ref, rel=1e-6)
-    # every 3rd row: an estimate of the same mean (random texture: within 2 %)
-    assert S.interior_step(t, m, row_stride=3) == pytest.approx(ref, rel=0.02)
+    # every 3rd row: exactly the pairs of those rows (horizontal, and with the row below),
+    # strip by strip as well; an estimate of the same mean (random texture: within 2 %)
+    rows = np.arange(0, 300, 3)
+    below = rows[rows < 299]
+    dh3 = np.abs(t[rows, 1:] - t[rows, :-1]).mean(axis=2)[m[rows, 1:] & m[rows, :-1]]
+    dv3 = np.abs(t[below + 1] - t[below]).mean(axis=2)[m[below + 1] & m[below]]
+    ref3 = float(np.concatenate([dh3, dv3]).mean())
+    assert S.interior_step(t, m, row_stride=3) == pytest.approx(ref3, rel=1e-6)
+    assert ref3 == pytest.approx(ref, rel=0.02)
     assert S.interior_step(np.ascontiguousarray(np.moveaxis(t, 2, 0)), m, channels_first=True) == pytest.approx(ref, rel=1e-6)
