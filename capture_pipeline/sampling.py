@@ -141,6 +141,7 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
     half = np.float32(0.5)
     one = np.float32(1)
     zero = np.float32(0)
+    use_power = detail_power != one  # (decided once: in the loop LLVM called powf anyway)
     # square tiles of texels: a tile's footprint in each view stays in the caches
     nt = (R + _TILE - 1) // _TILE
     for tile in prange(nt * nt):
@@ -238,7 +239,7 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
                 l0 /= sw
                 l1 /= sw
                 l2 /= sw
-                if detail_power != one:
+                if use_power:
                     w = w ** detail_power
                 if cubic:
                     s0, s1, s2 = _cubic3(images[v], lut, px, py)
