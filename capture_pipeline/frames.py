@@ -74,9 +74,11 @@ class FrameReader:
     def available(self, cam: str, frame: int) -> bool:
         return self.entry(cam, frame) is not None
 
-    def read_raw(self, cam: str, frame: int, bgr: bool = False) -> np.ndarray:
+    def read_raw(self, cam: str, frame: int, bgr: bool = False,
+                 out: np.ndarray | None = None) -> np.ndarray:
         """The decoded file (uint8/uint16/float32), no transfer undone; ``bgr``: colour
-        channels in OpenCV's B, G, R order (no channel-swap copy)."""
+        channels in OpenCV's B, G, R order (no channel-swap copy); ``out``: decoded into
+        when it has the frame's shape and dtype (then returned, see ``decode_image``)."""
         e = self.entry(cam, frame)
         if e is None:
             raise InputError(f"camera {cam} frame {frame}: dropped by the recorder")
@@ -85,7 +87,7 @@ class FrameReader:
             return np.ascontiguousarray(img[:, :, ::-1]) if bgr and img.ndim == 3 else img
         rel, digest, _size = e
         return decode_image(self.view.blob(digest), "." + rel.rsplit(".", 1)[-1],
-                            f"camera {cam} frame {frame} ({rel})", bgr=bgr)
+                            f"camera {cam} frame {frame} ({rel})", bgr=bgr, out=out)
 
     def read(self, cam: str, frame: int) -> np.ndarray:
         return to_linear(self.read_raw(cam, frame), self.transfer, self.bit_depth)

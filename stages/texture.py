@@ -192,12 +192,12 @@ class _Views:
     filled in place) and ``lows[v]`` its linear Gaussian level ``level`` (None at level 0)."""
 
     def __init__(self, cams: list[RigCamera], read, decode_table, level: int, workers: int = 2,
-                 rois: list | None = None):
+                 rois: list | None = None, read_into: bool = False):
         from concurrent.futures import ThreadPoolExecutor
         import threading
 
         self.cams, self.read, self.level = cams, read, level
-        self.rois = rois
+        self.rois, self.read_into = rois, read_into
         self.decode_table = decode_table
         self.lut = np.zeros(0, np.float32)  # set with the first image's dtype
         self.stack = None
@@ -225,10 +225,19 @@ class _Views:
 
     def _load_one(self, v: int) -> None:
         cam = self.cams[v]
-        img = self.read(cam.id)
+        with self._lock:
+            slot = self.stack[v] if self.stack is not None and self.read_into else None
+        img = self.read(cam.id, out=slot) if slot is not None else self.read(cam.id)
         if img is None:
             return
-        img = np.asarray(img)
+        if img is not slot:  # not decoded in place: check it and copy it in
+            self._store(v, np.asarray(img))
+        if self.level > 0:
+            self._level(v, self.stack[v])
+        self.present[v] = True
+
+    def _store(self, v: int, img: np.ndarray) -> None:
+        cam = self.cams[v]
         if img.ndim == 2:
             img = np.repeat(img[:, :, None], 3, axis=2)
         img = img[:, :, :3]
@@ -247,28 +256,29 @@ class _Views:
                                  f"{img.dtype}, the other cameras' {self.stack.shape[2]}x"
                                  f"{self.stack.shape[1]} {self.stack.dtype}")
         self.stack[v] = img
-        if self.level > 0:
-            H, W = img.shape[:2]
-            x0, y0, x1, y1 = self.rois[v] if self.rois is not None else (0, 0, W, H)
-            crop = img[y0:y1, x0:x1]
-            if img.dtype == np.uint8:
-                # linear light in 16 bits (cv2.LUT 8U -> 16U; quantisation 8e-6) halves the
-                # bytes the pyramid reads; its first levels run on integers
-                part = lowpass_pyramid(cv2.LUT(crop, self._lut16()), self.level).astype(np.float32)
-                part *= np.float32(1.0 / 65535.0)
-            else:
-                part = lowpass_pyramid(np.ascontiguousarray(self.linear(crop)), self.level)
-            if (x0, y0, x1, y1) == (0, 0, W, H):
-                self.lows[v] = part
-            else:  # the level of the whole frame, computed (and valid) inside the ROI only
-                h, w = H, W
-                for _ in range(self.level):
-                    h, w = (h + 1) // 2, (w + 1) // 2
-                low = np.zeros((h, w, 3), np.float32)
-                r, c = y0 >> self.level, x0 >> self.level
-                low[r:r + part.shape[0], c:c + part.shape[1]] = part
-                self.lows[v] = low
-        self.present[v] = True
+
+    def _level(self, v: int, img: np.ndarray) -> None:
+        """``lows[v]``: the linear Gaussian level of the view's image (inside its ROI)."""
+        H, W = img.shape[:2]
+        x0, y0, x1, y1 = self.rois[v] if self.rois is not None else (0, 0, W, H)
+        crop = img[y0:y1, x0:x1]
+        if img.dtype == np.uint8:
+            # linear light in 16 bits (cv2.LUT 8U -> 16U; quantisation 8e-6) halves the
+            # bytes the pyramid reads; its first levels run on integers
+            part = lowpass_pyramid(cv2.LUT(crop, self._lut16()), self.level).astype(np.float32)
+            part *= np.float32(1.0 / 65535.0)
+        else:
+            part = lowpass_pyramid(np.ascontiguousarray(self.linear(crop)), self.level)
+        if (x0, y0, x1, y1) == (0, 0, W, H):
+            self.lows[v] = part
+        else:  # the level of the whole frame, computed (and valid) inside the ROI only
+            h, w = H, W
+            for _ in range(self.level):
+                h, w = (h + 1) // 2, (w + 1) // 2
+            low = np.zeros((h, w, 3), np.float32)
+            r, c = y0 >> self.level, x0 >> self.level
+            low[r:r + part.shape[0], c:c + part.shape[1]] = part
+            self.lows[v] = low
 
     def _lut16(self) -> np.ndarray:
         if getattr(self, "_l16", None) is None:
@@ -310,7 +320,8 @@ def _roi(vertices: np.ndarray, cam: RigCamera, level: int) -> tuple[int, int, in
 
 def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
                   face_uvs: np.ndarray, cams: list[RigCamera], read, cfg: Config,
-                  store=None, decode_table=None, bgr: bool = False) -> FrameTexture:
+                  store=None, decode_table=None, bgr: bool = False,
+                  read_into: bool = False) -> FrameTexture:
     """Texture one frame.
 
     ``vertices (V, 3)`` mm, ``faces (F, 3)``, packed ``uvs (T, 2)``, ``face_uvs (F, 3)``;
@@ -318,7 +329,9 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
     float32 linear RGB or the file's uint8/uint16 codes (then ``decode_table(dtype)``
     gives the table decoding them to linear), or None when that camera's frame is
     missing; with ``bgr`` the images' channels are in OpenCV's B, G, R order (the colour
-    matrices are permuted to match).  Every image is read on two threads while the
+    matrices are permuted to match); with ``read_into`` ``read(cam_id, out=slot)`` may
+    decode into ``slot``, the image's ``(H, W, 3)`` place in the frame stack (returning
+    it; any other array is copied in).  Every image is read on two threads while the
     visibility pass runs, and kept (as read) until the frame is done.
     """
     from capture_pipeline.sampling import compose, copy_gutter, low_band
@@ -330,7 +343,8 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
     lay = _layout(tm, gm)
     timings["texel_map"] = time.perf_counter() - t0
     L = cfg.band_level
-    views = _Views(cams, read, decode_table, L, rois=[_roi(vertices, c, L) for c in cams])
+    views = _Views(cams, read, decode_table, L, rois=[_roi(vertices, c, L) for c in cams],
+                   read_into=read_into)
     try:
         t0 = time.perf_counter()
         G = gm.resolution
@@ -606,8 +620,8 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             if not avail:
                 raise InputError(f"frame {f}: no camera has this frame")
             ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail,
-                               lambda cid, f=f: reader.read_raw(cid, f, bgr=True), cfg, store,
-                               decode_table=reader.decode_table, bgr=True)
+                               lambda cid, f=f, out=None: reader.read_raw(cid, f, bgr=True, out=out),
+                               cfg, store, decode_table=reader.decode_table, bgr=True, read_into=True)
             t0 = time.perf_counter()
             exr = encoder.submit(encode_exr, ft.planes) if cfg.write_exr else None
             png = preview_png(downsample(ft.planes, P), island) if cfg.write_preview else None

@@ -268,23 +268,42 @@ def import_colour_science():
 
 # ---------------------------------------------------------------- generic
 
-def decode_image(data: bytes, ext: str, name: str = "<bytes>", bgr: bool = False) -> np.ndarray:
+def decode_image(data: bytes, ext: str, name: str = "<bytes>", bgr: bool = False,
+                 out: np.ndarray | None = None) -> np.ndarray:
     """Decode image bytes of type ``ext`` (".png", ".jpg", ".jpeg", ".exr").
 
     PNG/JPEG -> ``uint8``/``uint16`` RGB(A) or ``(H, W)`` grey; EXR -> ``float32`` ``(H, W, C)``.
     ``bgr``: colour channels in OpenCV's order B, G, R (A) instead (saves the swap's copy
-    of every pixel).  ``name`` is only used in error messages.
+    of every pixel).  ``out``: an array the image is decoded into when it has the image's
+    shape and dtype (then it is returned; PNG is decoded in place, other types copied),
+    else a new array is returned.  ``name`` is only used in error messages.
     """
     ext = ext.lower() if ext.startswith(".") else "." + ext.lower()
     if ext not in _EXTS:
         raise InputError(f"{name}: unsupported image type {ext!r}, expected one of {_EXTS}")
     if ext == ".exr":
         img = decode_exr(data, name)
-        return _to_cv(img) if bgr and img.ndim == 3 and img.shape[2] in (3, 4) else img
+        img = _to_cv(img) if bgr and img.ndim == 3 and img.shape[2] in (3, 4) else img
+        return _into(img, out)
+    if ext == ".png" and data[:8] == b"\x89PNG\r\n\x1a\n":
+        from capture_pipeline.exchange.png import decode_png, png_shape  # noqa: PLC0415
+
+        shape, dtype = png_shape(data, name)
+        fits = out is not None and out.shape == shape and out.dtype == dtype and out.flags.c_contiguous
+        img = decode_png(data, name, bgr=bgr, out=out if fits else None)
+        if img is not None:
+            return img
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"{name}: not a decodable {ext} image")
-    return img if bgr else _from_cv(img)
+    return _into(img if bgr else _from_cv(img), out)
+
+
+def _into(img: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    if out is not None and out.shape == img.shape and out.dtype == img.dtype:
+        out[...] = img
+        return out
+    return img
 
 
 def read_image(path: PathLike) -> np.ndarray:
