@@ -234,11 +234,13 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
                     l0 += w11 * lowg[v, yb, xb, 0]
                     l1 += w11 * lowg[v, yb, xb, 1]
                     l2 += w11 * lowg[v, yb, xb, 2]
-                px /= sw
-                py /= sw
-                l0 /= sw
-                l1 /= sw
-                l2 /= sw
+                if sw != one:  # a corner unseen: renormalise (one reciprocal, not five divisions)
+                    isw = one / sw
+                    px *= isw
+                    py *= isw
+                    l0 *= isw
+                    l1 *= isw
+                    l2 *= isw
                 if use_power:
                     w = w ** detail_power
                 if cubic:
@@ -253,9 +255,10 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
                 hn2 += w * (colour[v, 2, 0] * d0 + colour[v, 2, 1] * d1 + colour[v, 2, 2] * d2)
                 hd += w
             if hd > zero:
-                b0 += hn0 / hd
-                b1 += hn1 / hd
-                b2 += hn2 / hd
+                ihd = one / hd
+                b0 += hn0 * ihd
+                b1 += hn1 * ihd
+                b2 += hn2 * ihd
             out[0, r, c] = b0
             out[1, r, c] = b1
             out[2, r, c] = b2
