@@ -74,6 +74,14 @@ class FrameReader:
     def available(self, cam: str, frame: int) -> bool:
         return self.entry(cam, frame) is not None
 
+    def decodes_bgr(self, cam: str, frame: int) -> bool:
+        """Whether :meth:`read_raw` is fastest with ``bgr=True``: the file is decoded by
+        OpenCV (JPEG, video), whose order is B, G, R; PNG and EXR decode as R, G, B."""
+        e = self.entry(cam, frame)
+        if e is None or isinstance(e, dict):
+            return e is not None
+        return e[0].rsplit(".", 1)[-1].lower() not in ("png", "exr")
+
     def read_raw(self, cam: str, frame: int, bgr: bool = False,
                  out: np.ndarray | None = None) -> np.ndarray:
         """The decoded file (uint8/uint16/float32), no transfer undone; ``bgr``: colour

@@ -468,14 +468,15 @@ def island_mask(tm: TexelMap, size: int, inside_only: bool = False,
 def preview_png(small: np.ndarray, island: np.ndarray) -> bytes:
     """8-bit sRGB preview of a downsampled RGBA texture ``(S, S, 4)`` and its island mask
     ``(S, S)``; unobserved texels of the islands magenta, background black."""
-    from capture_pipeline.exchange.images import encode_png, to_srgb8_fast
+    from capture_pipeline.exchange.images import to_srgb8_fast
+    from capture_pipeline.exchange.png import encode_png_up
 
     a = small[:, :, 3]
     rgb = small[:, :, :3].copy()
     unseen = island & (a < 1e-3)
     rgb[unseen] = UNSEEN_RGB
     rgb[~island] = 0
-    return encode_png(to_srgb8_fast(rgb), compression=1)  # a preview: speed over size
+    return encode_png_up(to_srgb8_fast(rgb))  # libdeflate level 1: a preview, speed over size
 
 
 def encode_exr(planes: np.ndarray) -> bytes:
@@ -619,9 +620,11 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             avail = [c for c in cams if reader.available(c.id, f)]
             if not avail:
                 raise InputError(f"frame {f}: no camera has this frame")
+            # one channel order for the frame stack: OpenCV's when any file decodes that way
+            bgr = any(reader.decodes_bgr(c.id, f) for c in avail)
             ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail,
-                               lambda cid, f=f, out=None: reader.read_raw(cid, f, bgr=True, out=out),
-                               cfg, store, decode_table=reader.decode_table, bgr=True, read_into=True)
+                               lambda cid, f=f, bgr=bgr, out=None: reader.read_raw(cid, f, bgr, out),
+                               cfg, store, decode_table=reader.decode_table, bgr=bgr, read_into=True)
             t0 = time.perf_counter()
             exr = encoder.submit(encode_exr, ft.planes) if cfg.write_exr else None
             png = preview_png(downsample(ft.planes, P), island) if cfg.write_preview else None

@@ -135,3 +135,38 @@ def test_frame_level_inside_the_mesh_box_gives_the_whole_frame_bytes(monkeypatch
     monkeypatch.setattr(tex, "_roi", lambda v, cam, level: (0, 0) + tuple(cam.size))
     b = run().planes
     assert np.array_equal(a, b)
+
+
+def test_texture_frame_channel_order_and_in_place_reads_give_the_same_bytes():
+    """Frames handed over in OpenCV's B, G, R order (``bgr=True``: the colour matrices are
+    permuted instead of the pixels) give the texture of R, G, B frames up to float
+    rounding (the colour products are summed in another order: 1e-6 relative), and
+    frames decoded in place into the frame stack (``read_into``) give the texture of
+    frames read as new arrays byte for byte."""
+    import stages.texture as tex
+    from capture_pipeline.exchange.images import to_srgb8
+    from capture_pipeline.frames import decode_table
+    from tests.capture_pipeline.texture_scene import make_scene, render
+
+    sc = make_scene(n_cams=3, image_scale=0.0625, tex_size=256)
+    rgb = {c.id: to_srgb8(render(sc, c)) for c in sc.cams}
+    bgr = {k: np.ascontiguousarray(v[:, :, ::-1]) for k, v in rgb.items()}
+    cfg = tex.Config(resolution=512)
+    table = lambda dt: decode_table(dt, "srgb")
+    into = []
+
+    def read_into(cid, out=None):
+        if out is None:
+            return bgr[cid]
+        into.append(cid)
+        out[...] = bgr[cid]
+        return out
+
+    run = lambda read, **kw: tex.texture_frame(sc.vertices, sc.faces, sc.uvs, sc.face_uvs, sc.cams,
+                                               read, cfg, decode_table=table, **kw).planes
+    a = run(rgb.get)
+    b = run(bgr.get, bgr=True)
+    assert (a[3] > 0).mean() > 0.2
+    np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-7)
+    assert np.array_equal(b, run(read_into, bgr=True, read_into=True))
+    assert into  # at least one camera (those after the stack exists) was decoded in place

@@ -154,3 +154,19 @@ def test_damaged_files_are_input_errors():
         decode_png(short, "cam03.png")
     with pytest.raises(InputError, match="cam03.png: not a PNG file"):
         decode_png(b"GIF89a" + bytes(40), "cam03.png")
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("C", [1, 3, 4])
+def test_encode_png_up_round_trips(dtype, C):
+    """The preview writer's files read back exactly, through libpng and through
+    decode_png, and the same array gives the same bytes."""
+    from capture_pipeline.exchange.png import encode_png_up
+
+    img = _image(dtype, C, h=40, w=29, seed=3)
+    data = encode_png_up(img)
+    assert data == encode_png_up(img.copy())
+    np.testing.assert_array_equal(_libpng(data, False), img)
+    np.testing.assert_array_equal(decode_png(data), img)
+    with pytest.raises(ValueError, match="expected"):
+        encode_png_up(img.astype(np.float32))
