@@ -318,10 +318,18 @@ def _roi(vertices: np.ndarray, cam: RigCamera, level: int) -> tuple[int, int, in
     return x0, y0, x1, y1
 
 
+def frame_views(vertices: np.ndarray, cams: list[RigCamera], read, cfg: Config,
+                decode_table=None, read_into: bool = False) -> _Views:
+    """Start reading one frame's images (see :func:`texture_frame`) on two threads."""
+    L = cfg.band_level
+    return _Views(cams, read, decode_table, L, rois=[_roi(vertices, c, L) for c in cams],
+                  read_into=read_into)
+
+
 def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
                   face_uvs: np.ndarray, cams: list[RigCamera], read, cfg: Config,
                   store=None, decode_table=None, bgr: bool = False,
-                  read_into: bool = False) -> FrameTexture:
+                  read_into: bool = False, views: "_Views | None" = None) -> FrameTexture:
     """Texture one frame.
 
     ``vertices (V, 3)`` mm, ``faces (F, 3)``, packed ``uvs (T, 2)``, ``face_uvs (F, 3)``;
@@ -332,7 +340,9 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
     matrices are permuted to match); with ``read_into`` ``read(cam_id, out=slot)`` may
     decode into ``slot``, the image's ``(H, W, 3)`` place in the frame stack (returning
     it; any other array is copied in).  Every image is read on two threads while the
-    visibility pass runs, and kept (as read) until the frame is done.
+    visibility pass runs, and kept (as read) until the frame is done; ``views``, from
+    :func:`frame_views` with the same cameras, is reading already (then ``read``,
+    ``decode_table`` and ``read_into`` are its), and is closed here.
     """
     from capture_pipeline.sampling import compose, copy_gutter, low_band
     from capture_pipeline.texel_views import interpolate as fast_interpolate, top_views, view_pass
@@ -343,8 +353,8 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
     lay = _layout(tm, gm)
     timings["texel_map"] = time.perf_counter() - t0
     L = cfg.band_level
-    views = _Views(cams, read, decode_table, L, rois=[_roi(vertices, c, L) for c in cams],
-                   read_into=read_into)
+    if views is None:
+        views = frame_views(vertices, cams, read, cfg, decode_table, read_into)
     try:
         t0 = time.perf_counter()
         G = gm.resolution
@@ -604,27 +614,36 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     fsum = fsq = None
     timings = []
     store = getattr(inputs["meshes"], "store", None)
-    t0 = time.perf_counter()
-    tm, gm = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
-    res.timing("texel_map", time.perf_counter() - t0)  # build, or read from the store
-    P = min(cfg.preview_size, cfg.resolution)
-    lay = _layout(tm, gm)
-    island = island_mask(tm, P, layout=lay) if cfg.write_preview else None
-    first, last = frame_range(inputs, cfg)
-    qa = min(max(cfg.qa_frame, first), last - 1)
-    # the EXR is compressed on OpenEXR's threads (without the GIL) while this thread
-    # makes the preview, the stats and the QA measures from the same planes
+
+    def start(f: int):
+        avail = [c for c in cams if reader.available(c.id, f)]
+        if not avail:
+            raise InputError(f"frame {f}: no camera has this frame")
+        # one channel order for the frame stack: OpenCV's when any file decodes that way
+        bgr = any(reader.decodes_bgr(c.id, f) for c in avail)
+        read = lambda cid, out=None: reader.read_raw(cid, f, bgr, out)  # noqa: E731
+        return avail, bgr, frame_views(ms.vertices(f), avail, read, cfg, reader.decode_table,
+                                       read_into=True)
+
+    # the first frame's images decode while the texel maps, the layout and the kernels load
+    pending = start(frames.start)
     encoder = ThreadPoolExecutor(max_workers=1)
     try:
+        t0 = time.perf_counter()
+        tm, gm = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
+        res.timing("texel_map", time.perf_counter() - t0)  # build, or read from the store
+        P = min(cfg.preview_size, cfg.resolution)
+        lay = _layout(tm, gm)
+        island = island_mask(tm, P, layout=lay) if cfg.write_preview else None
+        first, last = frame_range(inputs, cfg)
+        qa = min(max(cfg.qa_frame, first), last - 1)
+        # the EXR is compressed on OpenEXR's threads (without the GIL) while this thread
+        # makes the preview, the stats and the QA measures from the same planes
         for f in progress.track(frames, f"texture frames {frames.start}-{frames.stop - 1}"):
-            avail = [c for c in cams if reader.available(c.id, f)]
-            if not avail:
-                raise InputError(f"frame {f}: no camera has this frame")
-            # one channel order for the frame stack: OpenCV's when any file decodes that way
-            bgr = any(reader.decodes_bgr(c.id, f) for c in avail)
-            ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail,
-                               lambda cid, f=f, bgr=bgr, out=None: reader.read_raw(cid, f, bgr, out),
-                               cfg, store, decode_table=reader.decode_table, bgr=bgr, read_into=True)
+            avail, bgr, views = pending if pending is not None else start(f)
+            pending = None
+            ft = texture_frame(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs, avail, None,
+                               cfg, store, bgr=bgr, views=views)
             t0 = time.perf_counter()
             exr = encoder.submit(encode_exr, ft.planes) if cfg.write_exr else None
             png = preview_png(downsample(ft.planes, P), island) if cfg.write_preview else None
@@ -646,6 +665,8 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             timings.append({"frame": f, **{k: round(v, 4) for k, v in ft.timings.items()}})
             del ft, exr  # the planes (1 GB at 8K) go before the next frame's are made
     finally:
+        if pending is not None:  # failed before the first frame: stop its readers
+            pending[2].close()
         encoder.shutdown(wait=True)
     start = frames.start
     res.array(f"stats/{start:06d}.npy", np.stack(stats), units="views, weight, coverage")
