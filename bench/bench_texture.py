@@ -19,7 +19,8 @@ exactly as ``capture-pipeline texture`` does.
 (b) scale: one frame, 24 views of 4096x3000, 8192x8192 texture, end to end (PNG decode,
     visibility, sampling, blending, EXR + preview encode) in a fresh process with the 8K
     texel map already in the store (built by a first run).  Target < 20 s wall on 2
-    cores, peak RSS < 6 GB.  The split comes from the stage's own per-frame timings.
+    cores, peak RSS < 6 GB: the median of three runs, each in a fresh process (all three
+    walls reported).  The split comes from the stage's own per-frame timings.
 
 Writes bench/results/texture.json.
 """
@@ -269,6 +270,10 @@ def _child(d: Path, store: Path, force: str) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+#: Fresh-process runs of the 8K frame (the median is reported).
+SCALE_RUNS = 3
+
+
 def bench_scale(store_dir: Path) -> dict:
     from capture_pipeline.exchange.mesh import read_obj
     from capture_pipeline.store import Store
@@ -287,13 +292,19 @@ def bench_scale(store_dir: Path) -> dict:
     t0 = time.perf_counter()
     texel_maps(m.uvs, m.face_uvs, Config(resolution=8192), store=st)  # build or read
     build = time.perf_counter() - t0
-    timed = _child(d, store, '"texture",')          # fresh process: reads the map back
+    # three fresh processes (each reads the map back): this 2-core VM's speed drifts by
+    # 15-20 % within minutes, so the median run is reported, with all three walls
+    runs = sorted((_child(d, store, '"texture",') for _ in range(SCALE_RUNS)), key=lambda r: r["wall_s"])
+    timed = runs[len(runs) // 2]
     tim = timed["timings"]
     split = {k: round(tim[k], 3) for k in ("decode", "visibility", "sampling", "blending", "encode") if k in tim}
     threads = round(tim.get("decode_threads", 0.0), 3)
     return {"inputs": {"views": 24, "image": [4096, 3000], "texture": 8192, "frames": 1,
                        "input_generation_s": round(gen, 1)},
             "wall_s": round(timed["wall_s"], 3), "split_s": split,
+            "wall_s_runs": [round(r["wall_s"], 3) for r in runs],
+            "peak_rss_mib_runs": [round(r["peak_rss_mib"], 1) for r in runs],
+            "wall_note": f"the median of {SCALE_RUNS} fresh-process runs; its split and peak memory",
             "decode_threads_busy_s": threads,
             "split_note": "split: the main thread's time in each part; 'decode' is its wait for the "
                           "images, which two reader threads decode (PNG, sRGB table, Gaussian "

@@ -60,3 +60,44 @@ def to_half(x: np.ndarray) -> np.ndarray:
     if a.size:
         _to_half(a.reshape(-1).view(np.uint32), out.reshape(-1).view(np.uint16))
     return out
+
+
+def _float_table() -> np.ndarray:
+    """float32 value of every half bit pattern (65536 entries, exact)."""
+    return np.arange(65536, dtype=np.uint16).view(np.float16).astype(np.float32)
+
+
+_TABLE: list = []
+
+
+@njit(cache=True, parallel=True)
+def _block_means(src, k, table, out):
+    C, S = src.shape[0], out.shape[0]
+    inv = np.float32(1.0) / np.float32(k * k)
+    for i in prange(S * C):
+        ch = i % C
+        r = i // C
+        acc = np.zeros(S, np.float32)
+        for y in range(r * k, r * k + k):  # rows read in order, k texels per block
+            for c in range(S):
+                a = np.float32(0)
+                for x in range(c * k, c * k + k):
+                    a += table[src[ch, y, x]]
+                acc[c] += a
+        for c in range(S):
+            out[r, c, ch] = acc[c] * inv
+
+
+def block_means(planes: np.ndarray, size: int) -> np.ndarray:
+    """Half-float planes ``(C, R, R)`` -> ``(size, size, C)`` float32 means of their
+    ``R / size`` square blocks (``size`` must divide ``R``: OpenCV's INTER_AREA then,
+    which has no half-float path)."""
+    C, R = planes.shape[0], planes.shape[1]
+    if planes.dtype != np.float16 or planes.shape != (C, R, R) or R % size:
+        raise ValueError(f"block_means: (C, R, R) float16 planes with size dividing R, got "
+                         f"{planes.shape} {planes.dtype} and size {size}")
+    if not _TABLE:
+        _TABLE.append(_float_table())
+    out = np.empty((size, size, C), np.float32)
+    _block_means(np.ascontiguousarray(planes).view(np.uint16), R // size, _TABLE[0], out)
+    return out

@@ -42,6 +42,7 @@ import numpy as np
 from numba import types
 from numba.extending import overload
 
+from .half import _bits
 from .jit import njit, prange
 
 
@@ -58,6 +59,28 @@ def _tap_impl(img, lut, y, x, ch):
     if isinstance(img.dtype, types.Integer):
         return lambda img, lut, y, x, ch: lut[img[y, x, ch]]
     return lambda img, lut, y, x, ch: img[y, x, ch]
+
+
+@njit(cache=True)
+def _half_bits(u):  # (not inlined at numba's level: its IR inliner warns on _bits' branches)
+    return _bits(u)
+
+
+def _put(out, ch, r, c, value, fbuf, ubuf):  # out[ch, r, c] = value (as half bits for uint16 out)
+    raise NotImplementedError
+
+
+@overload(_put, inline="always")
+def _put_impl(out, ch, r, c, value, fbuf, ubuf):
+    if isinstance(out.dtype, types.Integer):
+        def put_half(out, ch, r, c, value, fbuf, ubuf):
+            fbuf[0] = value
+            out[ch, r, c] = _half_bits(ubuf[0])
+        return put_half
+
+    def put(out, ch, r, c, value, fbuf, ubuf):
+        out[ch, r, c] = value
+    return put
 
 
 @njit(cache=True, inline="always")
@@ -148,6 +171,8 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
       r0 = (tile // nt) * _TILE
       c0 = (tile % nt) * _TILE
       wk = np.empty(max(K, 1), dtype=np.float32)  # the K views' weights at one texel
+      fbuf = np.empty(1, dtype=np.float32)  # a float32's bits, for half-float output
+      ubuf = fbuf.view(np.uint32)
       for r in range(r0, min(R, r0 + _TILE)):
         gy = (np.float32(r) + half) * s - half
         y0 = np.floor(gy)
@@ -259,10 +284,10 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
                 b0 += hn0 * ihd
                 b1 += hn1 * ihd
                 b2 += hn2 * ihd
-            out[0, r, c] = b0
-            out[1, r, c] = b1
-            out[2, r, c] = b2
-            out[3, r, c] = cov
+            _put(out, 0, r, c, b0, fbuf, ubuf)
+            _put(out, 1, r, c, b1, fbuf, ubuf)
+            _put(out, 2, r, c, b2, fbuf, ubuf)
+            _put(out, 3, r, c, cov, fbuf, ubuf)
 
 
 @njit(cache=True, parallel=True)
@@ -304,8 +329,10 @@ def compose(inside: np.ndarray, low: np.ndarray,
             images: np.ndarray, lut: np.ndarray, lowg: np.ndarray, colour: np.ndarray,
             cubic: bool, detail_power: float, out: np.ndarray,
             min_ratio: float = 0.0) -> np.ndarray:
-    """Fill the planes ``out (4, R, R) float32`` (R, G, B, coverage) where the mask
-    ``inside (R, R)`` (bool or uint8) is set (module docstring); other texels of ``out`` are left as they are.  Integer
+    """Fill the planes ``out (4, R, R)`` float32, or float16 (rounded as numpy's
+    ``astype(np.float16)``: the EXR's half floats without a float32 copy), (R, G, B,
+    coverage) where the mask ``inside (R, R)`` (bool or uint8) is set (module
+    docstring); other texels of ``out`` are left as they are.  Integer
     ``images`` are decoded through ``lut``, float32 ones are linear already."""
     R = inside.shape[0]
     G = low.shape[0]
@@ -329,8 +356,9 @@ def compose(inside: np.ndarray, low: np.ndarray,
     if images.dtype not in need or lut.size < need[images.dtype]:
         raise ValueError(f"compose: images must be uint8/uint16 (with a full decoding lut) or "
                          f"float32, got {images.dtype} and a lut of {lut.size}")
-    if out.shape != (4, R, R) or out.dtype != np.float32:
-        raise ValueError(f"compose: out must be (4, {R}, {R}) float32, got {out.shape} {out.dtype}")
+    if out.shape != (4, R, R) or out.dtype not in (np.float32, np.float16):
+        raise ValueError(f"compose: out must be (4, {R}, {R}) float32 or float16, got "
+                         f"{out.shape} {out.dtype}")
     if lut.size == 0:
         lut = np.zeros(1, np.float32)
     _compose(np.ascontiguousarray(inside).view(np.uint8), G,
@@ -338,7 +366,8 @@ def compose(inside: np.ndarray, low: np.ndarray,
                  np.ascontiguousarray(topi, np.int16), pxd, wd, images,
                  np.ascontiguousarray(lut, np.float32), np.ascontiguousarray(lowg, np.float32),
                  np.ascontiguousarray(colour, np.float32), bool(cubic),
-                 np.float32(detail_power), np.float32(min_ratio), out)
+                 np.float32(detail_power), np.float32(min_ratio),
+                 out.view(np.uint16) if out.dtype == np.float16 else out)
     return out
 
 
@@ -365,6 +394,8 @@ def low_band(wd: np.ndarray, pxd: np.ndarray, img: np.ndarray, lut: np.ndarray, 
 
 def copy_gutter(texel: np.ndarray, src_texel: np.ndarray, resolution: int, out: np.ndarray) -> None:
     """``out[texel[t]] = out[src_texel[t]]`` for every listed texel (gutter texels take
-    their nearest inside texel's values; inside texels have ``src_texel == texel``)."""
+    their nearest inside texel's values; inside texels have ``src_texel == texel``);
+    ``out (C, R, R)`` float32 or float16."""
     _copy_gutter(np.ascontiguousarray(texel, np.int32),
-                              np.ascontiguousarray(src_texel, np.int32), int(resolution), out)
+                 np.ascontiguousarray(src_texel, np.int32), int(resolution),
+                 out.view(np.uint16) if out.dtype == np.float16 else out)

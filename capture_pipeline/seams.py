@@ -151,6 +151,26 @@ def seam_step(texture: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray,
 _STRIP_TEXELS = 1 << 22
 
 
+def _sample(plane: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """Bilinear samples ``(N,)`` float32 of one plane ``(R, R)`` at ``px (N, 2)``, border
+    replicated: OpenCV's remap for float32 planes; for others (half floats) the four
+    neighbours are gathered and weighted in float32 (no full-plane float32 copy)."""
+    if plane.dtype == np.float32:
+        return sample(np.ascontiguousarray(plane), px).reshape(-1)
+    H, W = plane.shape
+    x0 = np.floor(px[:, 0])
+    y0 = np.floor(px[:, 1])
+    fx = (px[:, 0] - x0).astype(np.float32)
+    fy = (px[:, 1] - y0).astype(np.float32)
+    xa = np.clip(x0, 0, W - 1).astype(np.int64)
+    xb = np.clip(x0 + 1, 0, W - 1).astype(np.int64)
+    ya = np.clip(y0, 0, H - 1).astype(np.int64)
+    yb = np.clip(y0 + 1, 0, H - 1).astype(np.int64)
+    v = lambda y, x: plane[y, x].astype(np.float32)  # noqa: E731
+    return ((v(ya, xa) * (1 - fx) + v(ya, xb) * fx) * (1 - fy)
+            + (v(yb, xa) * (1 - fx) + v(yb, xb) * fx) * fy)
+
+
 def interior_step(texture: np.ndarray, inside: np.ndarray, channels_first: bool = False,
                   row_stride: int = 1) -> float:
     """Mean absolute difference (per channel) of 4-neighbour texel pairs inside islands.
@@ -267,15 +287,13 @@ def seam_ratio(texture: np.ndarray, faces: np.ndarray, face_uvs: np.ndarray, uvs
 
     def at(u):
         px = uv_to_pixel(u, R, R).astype(np.float32)
-        return np.stack([sample(np.ascontiguousarray(p, dtype=np.float32), px).reshape(-1)
-                         for p in planes], axis=1)
+        return np.stack([_sample(p, px) for p in planes], axis=1)
 
     ca0, cb0, ca1, cb1 = at(a0), at(b0), at(a1), at(b1)
     ok = np.ones(len(a0), bool)
     if weight is not None:
-        w = np.ascontiguousarray(weight, dtype=np.float32)
         for u in (a0, b0, a1, b1):
-            ok &= sample(w, uv_to_pixel(u, R, R).astype(np.float32)).reshape(-1) > 0.999
+            ok &= _sample(weight, uv_to_pixel(u, R, R).astype(np.float32)) > 0.999
     if not ok.any():
         return {"seam": float("nan"), "near": float("nan"), "ratio": float("nan"), "n": 0}
     seam = float(np.abs(ca0 - cb0)[ok].mean())

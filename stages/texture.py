@@ -117,7 +117,7 @@ class Config:
 class FrameTexture:
     """One frame's texture: dense full-resolution planes and geometry-grid statistics."""
 
-    planes: np.ndarray       # (4, R, R) float32: common linear R, G, B and coverage
+    planes: np.ndarray       # (4, R, R) float16: common linear R, G, B and coverage
     geo: TexelMap            # the geometry-grid map the stats live on
     view_count: np.ndarray   # (Ng,) uint8
     weight_sum: np.ndarray   # (Ng,) float32
@@ -425,7 +425,7 @@ def texture_frame(vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray,
         # full resolution: low band upsampled + high band of the K best views, one pass
         t0 = time.perf_counter()
         R = tm.resolution
-        planes = np.zeros((4, R, R), dtype=np.float32)
+        planes = np.zeros((4, R, R), dtype=np.float16)  # the EXR's half floats, made once
         stack = views.stack if views.stack is not None else np.zeros((V, 1, 1, 3), np.float32)
         t1 = time.perf_counter()
         compose(lay.inside, low_d, cover_d.reshape(G, G), topi, pxd.reshape(V, G, G, 2),
@@ -447,11 +447,16 @@ UNSEEN_RGB = (1.0, 0.0, 1.0)
 
 
 def downsample(planes: np.ndarray, size: int) -> np.ndarray:
-    """Area-average square planes ``(C, R, R)`` float32 to an image ``(size, size, C)``."""
+    """Area-average square planes ``(C, R, R)`` float32 or float16 to a float32 image
+    ``(size, size, C)``."""
     if planes.shape[1] == size:
-        return np.ascontiguousarray(np.moveaxis(planes, 0, 2))
-    return np.stack([cv2.resize(p, (size, size), interpolation=cv2.INTER_AREA) for p in planes],
-                    axis=2)
+        return np.ascontiguousarray(np.moveaxis(planes, 0, 2), dtype=np.float32)
+    if planes.dtype == np.float16 and planes.shape[1] % size == 0:
+        from capture_pipeline.half import block_means
+
+        return block_means(planes, size)
+    return np.stack([cv2.resize(p.astype(np.float32, copy=False), (size, size),
+                                interpolation=cv2.INTER_AREA) for p in planes], axis=2)
 
 
 def island_mask(tm: TexelMap, size: int, inside_only: bool = False,
@@ -481,12 +486,11 @@ def preview_png(small: np.ndarray, island: np.ndarray) -> bytes:
     from capture_pipeline.exchange.images import to_srgb8_fast
     from capture_pipeline.exchange.png import encode_png_up
 
-    a = small[:, :, 3]
-    rgb = small[:, :, :3].copy()
-    unseen = island & (a < 1e-3)
-    rgb[unseen] = UNSEEN_RGB
-    rgb[~island] = 0
-    return encode_png_up(to_srgb8_fast(rgb))  # libdeflate level 1: a preview, speed over size
+    srgb = to_srgb8_fast(small[:, :, :3])
+    # (marked after the conversion, on a third of the bytes: linear 0 and 1 are codes 0, 255)
+    srgb[island & (small[:, :, 3] < 1e-3)] = np.rint(np.asarray(UNSEEN_RGB) * 255).astype(np.uint8)
+    srgb[~island] = 0
+    return encode_png_up(srgb)  # libdeflate level 1: a preview, speed over size
 
 
 def encode_exr(planes: np.ndarray) -> bytes:
@@ -695,7 +699,9 @@ def _qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
     # every row up to 1K, above that an estimate from every (R / 1024)-th row and the
     # row below it (8 M texel pairs at 8K)
     stride = max(1, R // 1024)
-    full = inside & (planes[3] > 0.999)
+    # coverage >= 0, so half bit patterns order as the values do (a uint16 compare)
+    full = inside & (planes[3].view(np.uint16) > np.float16(0.999).view(np.uint16)) \
+        if planes.dtype == np.float16 else inside & (planes[3] > 0.999)
     res.json("qa/frame.json", {"frame": f, "seam": sr, "interior_step": interior_step(
         planes[:3], full, channels_first=True, row_stride=stride)})
     for name, (u, v) in CROPS.items():
@@ -704,7 +710,8 @@ def _qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
 
 
 def finalize(inputs, cfg: Config, chunks: list) -> Result:
-    from capture_pipeline.exchange.images import decode_image, encode_png, to_srgb8
+    from capture_pipeline.exchange.images import decode_image, to_srgb8
+    from capture_pipeline.exchange.png import encode_png_up as encode_png  # figures: fast
     from capture_pipeline.thresholds import TEXTURE_MIN_OBSERVED, TEXTURE_SEAM_RATIO_MAX
 
     ms = MeshSequence(inputs["meshes"])
@@ -783,7 +790,8 @@ def _gt_qa(res: Result, gt_dir, qa: int, tex: np.ndarray, stats: np.ndarray,
     capture's gt/textures), over island texels two or more cameras see."""
     import cv2
 
-    from capture_pipeline.exchange.images import decode_image, encode_png
+    from capture_pipeline.exchange.images import decode_image
+    from capture_pipeline.exchange.png import encode_png_up as encode_png
     from capture_pipeline.seams import masked_psnr, masked_ssim
 
     name = f"{qa:06d}.exr"

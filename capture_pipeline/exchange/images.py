@@ -184,7 +184,9 @@ def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half"
     if planes.ndim != 3 or len(names) != planes.shape[0]:
         raise ValueError(f"write_exr: planes {planes.shape} must be (C, H, W) with C = "
                          f"{len(names)} names")
-    if pixel_type == "half":  # numpy's astype bits, compiled (capture_pipeline.half)
+    if pixel_type == "half" and planes.dtype == np.float16:
+        chans = {name: np.ascontiguousarray(planes[i]) for i, name in enumerate(names)}
+    elif pixel_type == "half":  # numpy's astype bits, compiled (capture_pipeline.half)
         from capture_pipeline.half import to_half  # noqa: PLC0415
 
         chans = {name: to_half(planes[i]) for i, name in enumerate(names)}

@@ -100,7 +100,7 @@ def test_texture_frame_on_an_independent_render():
     imgs = {c.id: render(sc, c) for c in sc.cams}
     cfg = Config(resolution=512, geometry_resolution=512, depth_scale=1.0)
     ft = texture_frame(sc.vertices, sc.faces, sc.uvs, sc.face_uvs, sc.cams, imgs.get, cfg)
-    assert ft.planes.dtype == np.float32 and ft.planes.shape == (4, 512, 512)
+    assert ft.planes.dtype == np.float16 and ft.planes.shape == (4, 512, 512)
     rgb = np.moveaxis(ft.planes[:3], 0, 2)
     vc = ft.geo.scatter(ft.view_count, fill=0)
     m = sc.gt_valid & (vc >= 2)
@@ -139,8 +139,9 @@ def test_frame_level_inside_the_mesh_box_gives_the_whole_frame_bytes(monkeypatch
 
 def test_texture_frame_channel_order_and_in_place_reads_give_the_same_bytes():
     """Frames handed over in OpenCV's B, G, R order (``bgr=True``: the colour matrices are
-    permuted instead of the pixels) give the texture of R, G, B frames up to float
-    rounding (the colour products are summed in another order: 1e-6 relative), and
+    permuted instead of the pixels) give the texture of R, G, B frames up to rounding
+    (the colour products are summed in another order, which can flip the half float's
+    last bit: 2^-10 relative), and
     frames decoded in place into the frame stack (``read_into``) give the texture of
     frames read as new arrays byte for byte."""
     import stages.texture as tex
@@ -167,6 +168,7 @@ def test_texture_frame_channel_order_and_in_place_reads_give_the_same_bytes():
     a = run(rgb.get)
     b = run(bgr.get, bgr=True)
     assert (a[3] > 0).mean() > 0.2
-    np.testing.assert_allclose(b, a, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(b.astype(np.float32), a.astype(np.float32), rtol=2.0 ** -10, atol=1e-7)
+    assert (a != b).mean() < 0.01
     assert np.array_equal(b, run(read_into, bgr=True, read_into=True))
     assert into  # at least one camera (those after the stack exists) was decoded in place

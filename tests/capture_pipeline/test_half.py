@@ -4,6 +4,7 @@ bits on every special case and on millions of random bit patterns."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from capture_pipeline.half import to_half
 
@@ -43,3 +44,21 @@ def test_random_bit_patterns_and_shapes():
     p = rng.random((37, 53), dtype=np.float32)
     assert to_half(p).shape == (37, 53) and to_half(p).dtype == np.float16
     assert to_half(np.zeros((0, 4), np.float32)).shape == (0, 4)
+
+
+def test_block_means_equal_opencvs_area_average():
+    """block_means (half planes -> float32 block means) equals OpenCV's INTER_AREA on
+    the same values as float32, to float32 rounding, and refuses sizes not dividing R."""
+    import cv2
+
+    from capture_pipeline.half import block_means
+
+    rng = np.random.default_rng(5)
+    planes = rng.random((3, 64, 64), dtype=np.float32).astype(np.float16)
+    got = block_means(planes, 8)
+    ref = np.stack([cv2.resize(p.astype(np.float32), (8, 8), interpolation=cv2.INTER_AREA)
+                    for p in planes], axis=2)
+    assert got.shape == (8, 8, 3) and got.dtype == np.float32
+    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="size dividing R"):
+        block_means(planes, 7)

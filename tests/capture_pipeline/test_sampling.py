@@ -111,13 +111,23 @@ def _reference(sc, min_ratio=0.0):
     return r, c, rgb, cov
 
 
-def _run(sc, images=None, lut=None, min_ratio=0.0):
+def _run(sc, images=None, lut=None, min_ratio=0.0, dtype=np.float32):
     R = sc["inside"].shape[0]
-    out = np.zeros((4, R, R), np.float32)
+    out = np.zeros((4, R, R), dtype)
     compose(sc["inside"], sc["low"], sc["cover"], sc["topi"], sc["pxd"], sc["wd"],
             sc["images"] if images is None else images, sc["lut"] if lut is None else lut,
             sc["lowg"], sc["colour"], True, 1.0, out, min_ratio=min_ratio)
     return out
+
+
+def test_compose_half_output_is_numpys_rounding():
+    """With float16 planes, compose writes exactly what numpy's astype(float16) makes of
+    its float32 planes (the EXR's half floats without a float32 copy)."""
+    sc, _ = _scene()
+    a = _run(sc)
+    b = _run(sc, dtype=np.float16)
+    assert b.dtype == np.float16 and (a[:3] != 0).mean() > 0.3
+    assert np.array_equal(a.astype(np.float16).view(np.uint16), b.view(np.uint16))
 
 
 @pytest.mark.parametrize("min_ratio", [0.0, 0.6])

@@ -336,3 +336,25 @@ def test_geometry_grid_rule():
     assert geometry_grid(Config(resolution=1024, geometry_resolution=4096)) == 1024
     with pytest.raises(ValueError, match="geometry_resolution 0 \\(auto\\) or in 64..8192"):
         Config(resolution=1024, geometry_resolution=32)
+
+
+def test_preview_marks_unseen_texels_and_background():
+    """preview_png: seen island texels are the sRGB of their colour (to_srgb8's codes, at
+    most one off), unobserved island texels (alpha 0) magenta, background black."""
+    from capture_pipeline.exchange.images import to_srgb8
+    from capture_pipeline.exchange.png import decode_png
+    from stages.texture import preview_png
+
+    rng = np.random.default_rng(4)
+    small = rng.random((16, 16, 4), dtype=np.float32)
+    small[:, :, 3] = 1
+    small[2:5, 3:7, 3] = 0           # unseen
+    island = np.ones((16, 16), bool)
+    island[10:, :] = False           # background
+    img = decode_png(preview_png(small, island))
+    assert (img[2:5, 3:7] == (255, 0, 255)).all()
+    assert (img[10:] == 0).all()
+    seen = island.copy()
+    seen[2:5, 3:7] = False
+    ref = to_srgb8(small[:, :, :3])
+    assert np.abs(img[seen].astype(int) - ref[seen]).max() <= 1
