@@ -46,7 +46,7 @@ from capture_pipeline.texel_map import TexelMap, get_texel_map, stored_digest
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps
 
-VERSION = "12"  # 12: QA interior step summed strip by strip at every resolution; 11: previews through the 16-bit sRGB table; 10: default geometry grid = half the texture (up to 1024), alpha 0 where the nearest grid texel is unseen; 9: each view's high band minus its own low band interpolated from the geometry grid; 8: QA interior step from every (R / 1024)-th row above 1K; 7: compiled kernels (numba)
+VERSION = "13"  # 13: compose without divisions, PNG frames in R, G, B order (float rounding), half-float planes from compose, previews and stats from them; 12: QA interior step summed strip by strip at every resolution; 11: previews through the 16-bit sRGB table; 10: default geometry grid = half the texture (up to 1024), alpha 0 where the nearest grid texel is unseen; 9: each view's high band minus its own low band interpolated from the geometry grid; 8: QA interior step from every (R / 1024)-th row above 1K; 7: compiled kernels (numba)
 
 
 @dataclass(frozen=True)
