@@ -11,7 +11,12 @@ the result does not depend on the thread count.
 
 from __future__ import annotations
 
+import platform
+
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
 from .jit import njit, prange
 
@@ -44,6 +49,45 @@ def _bits(f):
         m += np.uint32(0x1000)
     # a rounding carry into the exponent is correct, up to infinity
     return sgn + np.uint16((m >> np.uint32(13)) + hexp)
+
+
+def _hardware_half() -> bool:
+    """Whether LLVM turns a float32 -> half ``fptrunc`` into one instruction here (x86
+    F16C, any AArch64) instead of a library call the JIT may not find."""
+    if platform.machine().lower() in ("aarch64", "arm64"):
+        return True
+    import llvmlite.binding as llvm  # noqa: PLC0415
+
+    return "+f16c" in llvm.get_host_cpu_features().flatten()
+
+
+HARDWARE_HALF = _hardware_half()
+
+
+@intrinsic
+def _fptrunc_half(typingctx, x):
+    # IEEE round to nearest even, subnormals, overflow to infinity; NaN stays NaN
+    # (quietened: its payload may differ from numpy's)
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(builder.fptrunc(args[0], ir.HalfType()), ir.IntType(16))
+    return types.uint16(types.float32), codegen
+
+
+@intrinsic
+def _float_bits(typingctx, x):
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(32))
+    return types.uint32(types.float32), codegen
+
+
+@njit(cache=True, inline="always")
+def half_bits(x):
+    """The half-float bits ``uint16`` of a float32 value inside compiled kernels: numpy's
+    ``astype(np.float16)`` for every value but NaN (which stays a NaN); one instruction
+    where the CPU has one (:data:`HARDWARE_HALF`), :func:`_bits` elsewhere."""
+    if HARDWARE_HALF:
+        return _fptrunc_half(x)
+    return _bits(_float_bits(x))
 
 
 @njit(cache=True, parallel=True)

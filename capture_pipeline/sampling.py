@@ -42,7 +42,7 @@ import numpy as np
 from numba import types
 from numba.extending import overload
 
-from .half import _bits
+from .half import half_bits
 from .jit import njit, prange
 
 
@@ -61,24 +61,18 @@ def _tap_impl(img, lut, y, x, ch):
     return lambda img, lut, y, x, ch: img[y, x, ch]
 
 
-@njit(cache=True)
-def _half_bits(u):  # (not inlined at numba's level: its IR inliner warns on _bits' branches)
-    return _bits(u)
-
-
-def _put(out, ch, r, c, value, fbuf, ubuf):  # out[ch, r, c] = value (as half bits for uint16 out)
+def _put(out, ch, r, c, value):  # out[ch, r, c] = value (its half bits for uint16 out)
     raise NotImplementedError
 
 
 @overload(_put, inline="always")
-def _put_impl(out, ch, r, c, value, fbuf, ubuf):
+def _put_impl(out, ch, r, c, value):
     if isinstance(out.dtype, types.Integer):
-        def put_half(out, ch, r, c, value, fbuf, ubuf):
-            fbuf[0] = value
-            out[ch, r, c] = _half_bits(ubuf[0])
+        def put_half(out, ch, r, c, value):
+            out[ch, r, c] = half_bits(value)
         return put_half
 
-    def put(out, ch, r, c, value, fbuf, ubuf):
+    def put(out, ch, r, c, value):
         out[ch, r, c] = value
     return put
 
@@ -171,8 +165,6 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
       r0 = (tile // nt) * _TILE
       c0 = (tile % nt) * _TILE
       wk = np.empty(max(K, 1), dtype=np.float32)  # the K views' weights at one texel
-      fbuf = np.empty(1, dtype=np.float32)  # a float32's bits, for half-float output
-      ubuf = fbuf.view(np.uint32)
       for r in range(r0, min(R, r0 + _TILE)):
         gy = (np.float32(r) + half) * s - half
         y0 = np.floor(gy)
@@ -284,10 +276,10 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
                 b0 += hn0 * ihd
                 b1 += hn1 * ihd
                 b2 += hn2 * ihd
-            _put(out, 0, r, c, b0, fbuf, ubuf)
-            _put(out, 1, r, c, b1, fbuf, ubuf)
-            _put(out, 2, r, c, b2, fbuf, ubuf)
-            _put(out, 3, r, c, cov, fbuf, ubuf)
+            _put(out, 0, r, c, b0)
+            _put(out, 1, r, c, b1)
+            _put(out, 2, r, c, b2)
+            _put(out, 3, r, c, cov)
 
 
 @njit(cache=True, parallel=True)

@@ -62,3 +62,31 @@ def test_block_means_equal_opencvs_area_average():
     np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-7)
     with pytest.raises(ValueError, match="size dividing R"):
         block_means(planes, 7)
+
+
+def test_half_bits_in_kernels_is_numpys_rounding():
+    """half_bits (the kernels' float32 -> half, one instruction where the CPU has it)
+    and its software path give numpy's bits for finite values across the half range,
+    subnormals, ties and overflow, and a NaN for NaN."""
+    import numba
+
+    from capture_pipeline.half import _bits, _float_bits, half_bits
+
+    @numba.njit
+    def both(a, hw, sw):
+        for i in range(a.size):
+            hw[i] = half_bits(a[i])
+            sw[i] = _bits(_float_bits(a[i]))
+
+    rng = np.random.default_rng(6)
+    a = np.concatenate([rng.standard_normal(1 << 18).astype(np.float32) * s
+                        for s in (1e-7, 1e-5, 1e-2, 1.0, 1e3, 6e4, 1e5)]
+                       + [np.arange(65536, dtype=np.uint16).view(np.float16).astype(np.float32),
+                          np.array([np.inf, -np.inf, 0.0, -0.0, 65504, 65519.99, 65520], np.float32)])
+    hw, sw = np.empty(a.size, np.uint16), np.empty(a.size, np.uint16)
+    both(a, hw, sw)
+    with np.errstate(over="ignore"):
+        ref = a.astype(np.float16).view(np.uint16)
+    fin = ~np.isnan(a)
+    assert np.array_equal(hw[fin], ref[fin]) and np.array_equal(sw[fin], ref[fin])
+    assert np.isnan(hw[~fin].view(np.float16)).all() and (~fin).any()
