@@ -449,12 +449,12 @@ UNSEEN_RGB = (1.0, 0.0, 1.0)
 def downsample(planes: np.ndarray, size: int) -> np.ndarray:
     """Area-average square planes ``(C, R, R)`` float32 or float16 to a float32 image
     ``(size, size, C)``."""
-    if planes.shape[1] == size:
-        return np.ascontiguousarray(np.moveaxis(planes, 0, 2), dtype=np.float32)
     if planes.dtype == np.float16 and planes.shape[1] % size == 0:
         from capture_pipeline.half import block_means
 
-        return block_means(planes, size)
+        return block_means(planes, size)  # (also the conversion alone, size = R)
+    if planes.shape[1] == size:
+        return np.ascontiguousarray(np.moveaxis(planes, 0, 2), dtype=np.float32)
     return np.stack([cv2.resize(p.astype(np.float32, copy=False), (size, size),
                                 interpolation=cv2.INTER_AREA) for p in planes], axis=2)
 
