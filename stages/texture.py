@@ -29,6 +29,7 @@ mean of all views' Gaussian-pyramid level ``band_level`` on the geometry grid, h
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -480,6 +481,26 @@ def island_mask(tm: TexelMap, size: int, inside_only: bool = False,
     return cv2.resize(dense.reshape(R, R), (size, size), interpolation=cv2.INTER_AREA) > 0.5
 
 
+@functools.cache
+def _srgb8_of_half() -> np.ndarray:
+    """The 8-bit sRGB code of every half-float bit pattern (to_srgb8's, exact)."""
+    from capture_pipeline.exchange.images import to_srgb8
+
+    v = np.arange(65536, dtype=np.uint16).view(np.float16).astype(np.float32)
+    return to_srgb8(np.nan_to_num(v, nan=0.0, posinf=1.0, neginf=0.0))
+
+
+def preview_png_full(planes: np.ndarray, island: np.ndarray) -> bytes:
+    """:func:`preview_png` of half-float planes ``(4, R, R)`` at their own size: each
+    value's sRGB code by one table lookup of its bits (exact, no float32 copy)."""
+    from capture_pipeline.exchange.png import encode_png_up
+
+    srgb = np.ascontiguousarray(np.moveaxis(_srgb8_of_half()[planes[:3].view(np.uint16)], 0, 2))
+    srgb[island & (planes[3] < 1e-3)] = np.rint(np.asarray(UNSEEN_RGB) * 255).astype(np.uint8)
+    srgb[~island] = 0
+    return encode_png_up(srgb)
+
+
 def preview_png(small: np.ndarray, island: np.ndarray) -> bytes:
     """8-bit sRGB preview of a downsampled RGBA texture ``(S, S, 4)`` and its island mask
     ``(S, S)``; unobserved texels of the islands magenta, background black."""
@@ -650,7 +671,10 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
                                cfg, store, bgr=bgr, views=views)
             t0 = time.perf_counter()
             exr = encoder.submit(encode_exr, ft.planes) if cfg.write_exr else None
-            png = preview_png(downsample(ft.planes, P), island) if cfg.write_preview else None
+            png = None
+            if cfg.write_preview:
+                png = (preview_png_full(ft.planes, island) if P == ft.planes.shape[1]
+                       else preview_png(downsample(ft.planes, P), island))
             st, dom = _grid_stats(ft, S)
             # dominant ids index the chunk's available cameras; remap to the rig camera order
             remap = np.array([cams.index(c) for c in avail] + [-1], dtype=np.int8)

@@ -358,3 +358,24 @@ def test_preview_marks_unseen_texels_and_background():
     seen[2:5, 3:7] = False
     ref = to_srgb8(small[:, :, :3])
     assert np.abs(img[seen].astype(int) - ref[seen]).max() <= 1
+
+
+def test_full_size_preview_from_half_planes():
+    """preview_png_full (half planes at their own size, one table lookup per value) gives
+    to_srgb8's codes exactly, with the same unseen and background marks."""
+    from capture_pipeline.exchange.images import to_srgb8
+    from capture_pipeline.exchange.png import decode_png
+    from stages.texture import preview_png_full
+
+    rng = np.random.default_rng(7)
+    planes = rng.random((4, 16, 16), dtype=np.float32).astype(np.float16)
+    planes[3] = 1
+    planes[3, 2:5, 3:7] = 0
+    island = np.ones((16, 16), bool)
+    island[10:, :] = False
+    img = decode_png(preview_png_full(planes, island))
+    assert (img[2:5, 3:7] == (255, 0, 255)).all() and (img[10:] == 0).all()
+    seen = island.copy()
+    seen[2:5, 3:7] = False
+    ref = to_srgb8(np.moveaxis(planes[:3], 0, 2).astype(np.float32))
+    assert np.array_equal(img[seen], ref[seen])
