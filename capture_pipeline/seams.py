@@ -17,6 +17,41 @@ from .blend import sample
 from .uv import uv_to_pixel
 
 
+_EDGES: dict = {}
+
+
+def _seam_edges(faces: np.ndarray, face_uvs: np.ndarray, keep: np.ndarray) -> tuple:
+    """The seam edges of a topology (memoised per topology: the QA asks twice per frame):
+    per half-edge its face, UV corners (ordered by vertex id) and opposite UV corner, and
+    the two half-edges ``e1, e2`` of every 3-D edge whose sides have different UVs."""
+    from .hashing import digest_bytes
+
+    key = digest_bytes(faces.tobytes() + face_uvs.tobytes() + keep.tobytes())
+    if key in _EDGES:
+        return _EDGES[key]
+    F = len(faces)
+    fid = np.repeat(np.arange(F), 3)
+    k = np.tile(np.arange(3), F)
+    a, b = faces[fid, k], faces[fid, (k + 1) % 3]
+    ta, tb = face_uvs[fid, k], face_uvs[fid, (k + 1) % 3]
+    opp = face_uvs[fid, (k + 2) % 3]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    flip = a > b
+    tlo = np.where(flip, tb, ta)
+    thi = np.where(flip, ta, tb)
+    sel = keep[fid]
+    key2 = lo[sel] * (faces.max() + 1) + hi[sel]
+    idx = np.flatnonzero(sel)
+    order = np.argsort(key2, kind="stable")
+    key2, idx = key2[order], idx[order]
+    pair = np.flatnonzero(key2[1:] == key2[:-1])
+    e1, e2 = idx[pair], idx[pair + 1]
+    seam = (tlo[e1] != tlo[e2]) | (thi[e1] != thi[e2])
+    _EDGES.clear()
+    _EDGES[key] = (fid, tlo, thi, opp, e1[seam], e2[seam])
+    return _EDGES[key]
+
+
 def seam_samples(faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray, resolution: int,
                  per_edge: int = 4, exclude_faces: np.ndarray | None = None,
                  owner: np.ndarray | None = None, vertices: np.ndarray | None = None,
@@ -49,24 +84,7 @@ def seam_samples(faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray, resol
         raise ValueError(f"seam_samples: uvs must be (T, 2), got {uvs.shape}")
     F = len(faces)
     keep = np.ones(F, bool) if exclude_faces is None else ~np.asarray(exclude_faces, bool)
-    fid = np.repeat(np.arange(F), 3)
-    k = np.tile(np.arange(3), F)
-    a, b = faces[fid, k], faces[fid, (k + 1) % 3]
-    ta, tb = face_uvs[fid, k], face_uvs[fid, (k + 1) % 3]
-    opp = face_uvs[fid, (k + 2) % 3]
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    flip = a > b
-    tlo = np.where(flip, tb, ta)
-    thi = np.where(flip, ta, tb)
-    sel = keep[fid]
-    key = lo[sel] * (faces.max() + 1) + hi[sel]
-    idx = np.flatnonzero(sel)
-    order = np.argsort(key, kind="stable")
-    key, idx = key[order], idx[order]
-    pair = np.flatnonzero(key[1:] == key[:-1])
-    e1, e2 = idx[pair], idx[pair + 1]
-    seam = (tlo[e1] != tlo[e2]) | (thi[e1] != thi[e2])
-    e1, e2 = e1[seam], e2[seam]
+    fid, tlo, thi, opp, e1, e2 = _seam_edges(faces, face_uvs, keep)
     t = (np.arange(per_edge) + 0.5) / per_edge
     half = float(inset) / resolution
 
