@@ -206,6 +206,7 @@ class _Views:
         self.present = [False] * len(cams)
         self.busy_s = 0.0  # summed over the reading threads
         self._lock = threading.Lock()
+        self._tls = threading.local()  # per reader thread: reused buffers
         self._pool = ThreadPoolExecutor(max_workers=workers)
         self.futures = [self._pool.submit(self._load, v) for v in range(len(cams))]
 
@@ -265,8 +266,14 @@ class _Views:
         crop = img[y0:y1, x0:x1]
         if img.dtype == np.uint8:
             # linear light in 16 bits (cv2.LUT 8U -> 16U; quantisation 8e-6) halves the
-            # bytes the pyramid reads; its first levels run on integers
-            part = lowpass_pyramid(cv2.LUT(crop, self._lut16()), self.level).astype(np.float32)
+            # bytes the pyramid reads; its first levels run on integers.  Into this
+            # thread's buffer: a fresh 36 MB array per view costs its page faults again
+            n = crop.shape[0] * crop.shape[1] * 3
+            buf = getattr(self._tls, "lut16", None)
+            if buf is None or buf.size < n:
+                buf = self._tls.lut16 = np.empty(n, np.uint16)
+            lin = cv2.LUT(crop, self._lut16(), dst=buf[:n].reshape(crop.shape))
+            part = lowpass_pyramid(lin, self.level).astype(np.float32)
             part *= np.float32(1.0 / 65535.0)
         else:
             part = lowpass_pyramid(np.ascontiguousarray(self.linear(crop)), self.level)
