@@ -528,6 +528,17 @@ def encode_exr(planes: np.ndarray) -> bytes:
     return encode_exr_planes(planes, ("R", "G", "B", "A"), pixel_type="half")
 
 
+def _stats_rgb(planes: np.ndarray, preview: np.ndarray | None, S: int) -> np.ndarray:
+    """``(S, S, 3)`` float64 block means of the planes' RGB for the flicker sums: from the
+    ``(2S, 2S, 4)`` preview's block means when there is one (2 x 2 means of means, the
+    same up to float32 rounding; the default 1024 preview and 512 stats), else direct."""
+    if preview is not None and preview.shape[0] == 2 * S:
+        v = preview[:, :, :3]
+        return ((v[0::2, 0::2] + v[1::2, 0::2]) + (v[0::2, 1::2] + v[1::2, 1::2])
+                ).astype(np.float64) * 0.25
+    return downsample(planes[:3], S).astype(np.float64)
+
+
 def _grid_stats(ft: FrameTexture, S: int) -> tuple[np.ndarray, np.ndarray]:
     """``(S, S, 3)`` float16 (view count, weight sum, coverage) and ``(S, S)`` int8 dominant
     camera on the stats grid (nearest sampling of the geometry grid)."""
@@ -678,16 +689,19 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
                                cfg, store, bgr=bgr, views=views)
             t0 = time.perf_counter()
             exr = encoder.submit(encode_exr, ft.planes) if cfg.write_exr else None
-            png = None
+            png = small_p = None
             if cfg.write_preview:
-                png = (preview_png_full(ft.planes, island) if P == ft.planes.shape[1]
-                       else preview_png(downsample(ft.planes, P), island))
+                if P == ft.planes.shape[1]:
+                    png = preview_png_full(ft.planes, island)
+                else:
+                    small_p = downsample(ft.planes, P)
+                    png = preview_png(small_p, island)
             st, dom = _grid_stats(ft, S)
             # dominant ids index the chunk's available cameras; remap to the rig camera order
             remap = np.array([cams.index(c) for c in avail] + [-1], dtype=np.int8)
             doms.append(remap[dom.astype(np.int64)])
             stats.append(st)
-            small = downsample(ft.planes[:3], S).astype(np.float64)
+            small = _stats_rgb(ft.planes, small_p, S)
             fsum = small if fsum is None else fsum + small
             fsq = small ** 2 if fsq is None else fsq + small ** 2
             if f == qa:  # the QA frame's full-resolution measures, while it is in memory

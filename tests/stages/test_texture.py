@@ -379,3 +379,16 @@ def test_full_size_preview_from_half_planes():
     seen[2:5, 3:7] = False
     ref = to_srgb8(np.moveaxis(planes[:3], 0, 2).astype(np.float32))
     assert np.array_equal(img[seen], ref[seen])
+
+
+def test_flicker_means_from_the_preview_equal_direct_block_means():
+    """The flicker sums' (S, S) RGB means taken as 2 x 2 means of the (2S, 2S) preview's
+    block means equal the planes' own S-block means to float32 rounding."""
+    from stages.texture import _stats_rgb, downsample
+
+    rng = np.random.default_rng(8)
+    planes = rng.random((4, 64, 64), dtype=np.float32).astype(np.float16)
+    direct = _stats_rgb(planes, None, 8)
+    via = _stats_rgb(planes, downsample(planes, 16), 8)
+    assert direct.shape == via.shape == (8, 8, 3)
+    np.testing.assert_allclose(via, direct, rtol=1e-6)
