@@ -11,6 +11,7 @@ the result does not depend on the thread count.
 
 from __future__ import annotations
 
+import functools
 import platform
 
 import numpy as np
@@ -106,12 +107,10 @@ def to_half(x: np.ndarray) -> np.ndarray:
     return out
 
 
-def _float_table() -> np.ndarray:
+@functools.cache
+def float_table() -> np.ndarray:
     """float32 value of every half bit pattern (65536 entries, exact)."""
     return np.arange(65536, dtype=np.uint16).view(np.float16).astype(np.float32)
-
-
-_TABLE: list = []
 
 
 @njit(cache=True, parallel=True)
@@ -140,8 +139,6 @@ def block_means(planes: np.ndarray, size: int) -> np.ndarray:
     if planes.dtype != np.float16 or planes.shape != (C, R, R) or R % size:
         raise ValueError(f"block_means: (C, R, R) float16 planes with size dividing R, got "
                          f"{planes.shape} {planes.dtype} and size {size}")
-    if not _TABLE:
-        _TABLE.append(_float_table())
     out = np.empty((size, size, C), np.float32)
-    _block_means(np.ascontiguousarray(planes).view(np.uint16), R // size, _TABLE[0], out)
+    _block_means(np.ascontiguousarray(planes).view(np.uint16), R // size, float_table(), out)
     return out

@@ -47,7 +47,7 @@ from capture_pipeline.texel_map import TexelMap, get_texel_map, stored_digest
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from capture_pipeline.visibility import camera_maps
 
-VERSION = "13"  # 13: compose without divisions, PNG frames in R, G, B order (float rounding), half-float planes from compose, previews and stats from them; 12: QA interior step summed strip by strip at every resolution; 11: previews through the 16-bit sRGB table; 10: default geometry grid = half the texture (up to 1024), alpha 0 where the nearest grid texel is unseen; 9: each view's high band minus its own low band interpolated from the geometry grid; 8: QA interior step from every (R / 1024)-th row above 1K; 7: compiled kernels (numba)
+VERSION = "14"  # 14: QA "fully covered" is coverage > 0.999 exactly (the half-bits compare dropped 0.99902); 13: compose without divisions, PNG frames in R, G, B order (float rounding), half-float planes from compose, previews and stats from them; 12: QA interior step summed strip by strip at every resolution; 11: previews through the 16-bit sRGB table; 10: default geometry grid = half the texture (up to 1024), alpha 0 where the nearest grid texel is unseen; 9: each view's high band minus its own low band interpolated from the geometry grid; 8: QA interior step from every (R / 1024)-th row above 1K; 7: compiled kernels (numba)
 
 
 @dataclass(frozen=True)
@@ -492,33 +492,34 @@ def island_mask(tm: TexelMap, size: int, inside_only: bool = False,
 def _srgb8_of_half() -> np.ndarray:
     """The 8-bit sRGB code of every half-float bit pattern (to_srgb8's, exact)."""
     from capture_pipeline.exchange.images import to_srgb8
+    from capture_pipeline.half import float_table
 
-    v = np.arange(65536, dtype=np.uint16).view(np.float16).astype(np.float32)
-    return to_srgb8(np.nan_to_num(v, nan=0.0, posinf=1.0, neginf=0.0))
+    return to_srgb8(np.nan_to_num(float_table(), nan=0.0, posinf=1.0, neginf=0.0))
+
+
+def _preview(srgb: np.ndarray, alpha: np.ndarray, island: np.ndarray) -> bytes:
+    # unobserved island texels magenta, background black (marked on the 8-bit codes:
+    # linear 0 and 1 are codes 0 and 255), libdeflate level 1: a preview, speed over size
+    from capture_pipeline.exchange.png import encode_png_up
+
+    srgb[island & (alpha < 1e-3)] = np.rint(np.asarray(UNSEEN_RGB) * 255).astype(np.uint8)
+    srgb[~island] = 0
+    return encode_png_up(srgb)
 
 
 def preview_png_full(planes: np.ndarray, island: np.ndarray) -> bytes:
     """:func:`preview_png` of half-float planes ``(4, R, R)`` at their own size: each
     value's sRGB code by one table lookup of its bits (exact, no float32 copy)."""
-    from capture_pipeline.exchange.png import encode_png_up
-
     srgb = np.ascontiguousarray(np.moveaxis(_srgb8_of_half()[planes[:3].view(np.uint16)], 0, 2))
-    srgb[island & (planes[3] < 1e-3)] = np.rint(np.asarray(UNSEEN_RGB) * 255).astype(np.uint8)
-    srgb[~island] = 0
-    return encode_png_up(srgb)
+    return _preview(srgb, planes[3], island)
 
 
 def preview_png(small: np.ndarray, island: np.ndarray) -> bytes:
     """8-bit sRGB preview of a downsampled RGBA texture ``(S, S, 4)`` and its island mask
     ``(S, S)``; unobserved texels of the islands magenta, background black."""
     from capture_pipeline.exchange.images import to_srgb8_fast
-    from capture_pipeline.exchange.png import encode_png_up
 
-    srgb = to_srgb8_fast(small[:, :, :3])
-    # (marked after the conversion, on a third of the bytes: linear 0 and 1 are codes 0, 255)
-    srgb[island & (small[:, :, 3] < 1e-3)] = np.rint(np.asarray(UNSEEN_RGB) * 255).astype(np.uint8)
-    srgb[~island] = 0
-    return encode_png_up(srgb)  # libdeflate level 1: a preview, speed over size
+    return _preview(to_srgb8_fast(small[:, :, :3]), small[:, :, 3], island)
 
 
 def encode_exr(planes: np.ndarray) -> bytes:
@@ -712,7 +713,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
                 res.file(f"previews/{f:06d}.png", png, media_type="image/png")
             ft.timings["encode"] = time.perf_counter() - t0  # with previews, stats and QA
             timings.append({"frame": f, **{k: round(v, 4) for k, v in ft.timings.items()}})
-            del ft, exr  # the planes (1 GB at 8K) go before the next frame's are made
+            del ft, exr  # the planes (0.5 GB at 8K) go before the next frame's are made
     finally:
         if pending is not None:  # failed before the first frame: stop its readers
             pending[2].close()
@@ -731,6 +732,16 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     return res
 
 
+def _above(alpha: np.ndarray, x: float) -> np.ndarray:
+    """``alpha > x`` for half-float coverage (>= 0, whose bit patterns order as the values
+    do): one uint16 compare against the smallest half above ``x`` (numpy's float16
+    compare converts every texel)."""
+    thr = np.float16(x)
+    if thr <= x:
+        thr = np.nextafter(thr, np.float16(np.inf))
+    return alpha.view(np.uint16) >= thr.view(np.uint16)
+
+
 def _qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
               ms: "MeshSequence", f: int) -> None:
     """Seam and interior steps (``qa/frame.json``) and the 100% crops
@@ -744,9 +755,7 @@ def _qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
     # every row up to 1K, above that an estimate from every (R / 1024)-th row and the
     # row below it (8 M texel pairs at 8K)
     stride = max(1, R // 1024)
-    # coverage >= 0, so half bit patterns order as the values do (a uint16 compare)
-    full = inside & (planes[3].view(np.uint16) > np.float16(0.999).view(np.uint16)) \
-        if planes.dtype == np.float16 else inside & (planes[3] > 0.999)
+    full = inside & _above(planes[3], 0.999)
     res.json("qa/frame.json", {"frame": f, "seam": sr, "interior_step": interior_step(
         planes[:3], full, channels_first=True, row_stride=stride)})
     for name, (u, v) in CROPS.items():

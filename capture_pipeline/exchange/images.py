@@ -288,11 +288,9 @@ def decode_image(data: bytes, ext: str, name: str = "<bytes>", bgr: bool = False
         img = _to_cv(img) if bgr and img.ndim == 3 and img.shape[2] in (3, 4) else img
         return _into(img, out)
     if ext == ".png" and data[:8] == b"\x89PNG\r\n\x1a\n":
-        from capture_pipeline.exchange.png import decode_png, png_shape  # noqa: PLC0415
+        from capture_pipeline.exchange.png import decode_png  # noqa: PLC0415
 
-        shape, dtype = png_shape(data, name)
-        fits = out is not None and out.shape == shape and out.dtype == dtype and out.flags.c_contiguous
-        img = decode_png(data, name, bgr=bgr, out=out if fits else None)
+        img = decode_png(data, name, bgr=bgr, out=out)
         if img is not None:
             return img
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)

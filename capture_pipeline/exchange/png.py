@@ -112,18 +112,11 @@ def png_header(data: bytes, name: str = "<bytes>") -> tuple[int, int, int, int, 
     return w, h, bd, ct, il
 
 
-def png_shape(data: bytes, name: str = "<bytes>") -> tuple[tuple, np.dtype]:
-    """The array shape and dtype :func:`decode_png` gives (bit depths below 8: uint8)."""
-    w, h, bd, ct, _il = png_header(data, name)
-    C = _CHANNELS.get(ct, 4 if ct == 4 else 3)
-    return ((h, w) if C == 1 else (h, w, C)), np.dtype(np.uint16 if bd == 16 else np.uint8)
-
-
 def decode_png(data: bytes, name: str = "<bytes>", bgr: bool = False,
                out: np.ndarray | None = None) -> np.ndarray | None:
-    """Decode a PNG (module docstring) into ``out`` when given (it must have the image's
-    shape and dtype: C-contiguous ``(H, W)`` or ``(H, W, C)``) or a new array; None
-    for the kinds of PNG left to OpenCV.  Damaged files raise :class:`InputError`."""
+    """Decode a PNG (module docstring) into ``out`` when it has the image's shape and
+    dtype (C-contiguous ``(H, W)`` or ``(H, W, C)``), else into a new array; None for the
+    kinds of PNG left to OpenCV.  Damaged files raise :class:`InputError`."""
     import deflate  # noqa: PLC0415
 
     w, h, bd, ct, il = png_header(data, name)
@@ -132,6 +125,7 @@ def decode_png(data: bytes, name: str = "<bytes>", bgr: bool = False,
     C = _CHANNELS[ct]
     nbytes = bd // 8
     stride = w * C * nbytes
+    mv = memoryview(data)  # chunk slices without copies (a camera frame has thousands)
     idat = []
     pos = 8
     while pos + 12 <= len(data):
@@ -141,10 +135,10 @@ def decode_png(data: bytes, name: str = "<bytes>", bgr: bool = False,
             raise InputError(f"{name}: PNG chunk {typ!r} at byte {pos} runs past the end of the file")
         if not typ[0] & 0x20:  # critical chunk (IHDR, PLTE, IDAT, IEND): check its CRC
             crc = struct.unpack(">I", data[end - 4:end])[0]
-            if deflate.crc32(data[pos + 4:end - 4]) != crc:
+            if deflate.crc32(mv[pos + 4:end - 4]) != crc:
                 raise InputError(f"{name}: PNG chunk {typ!r} at byte {pos} fails its CRC check")
         if typ == b"IDAT":
-            idat.append(data[pos + 8:end - 4])
+            idat.append(mv[pos + 8:end - 4])
         elif typ == b"IEND":
             break
         pos = end
@@ -157,11 +151,8 @@ def decode_png(data: bytes, name: str = "<bytes>", bgr: bool = False,
         raise InputError(f"{name}: PNG image data is damaged or of the wrong size ({e})") from None
     shape = (h, w) if C == 1 else (h, w, C)
     dtype = np.uint8 if nbytes == 1 else np.uint16
-    if out is None:
+    if out is None or out.shape != shape or out.dtype != dtype or not out.flags.c_contiguous:
         out = np.empty(shape, dtype)
-    elif out.shape != shape or out.dtype != dtype or not out.flags.c_contiguous:
-        raise ValueError(f"decode_png: out must be C-contiguous {shape} {np.dtype(dtype)}, got "
-                         f"{out.shape} {out.dtype}")
     bad = _unfilter(np.frombuffer(raw, np.uint8), h, stride, C * nbytes, nbytes,
                     bool(bgr and C >= 3), out.reshape(-1).view(np.uint8))
     if bad >= 0:
@@ -188,7 +179,7 @@ def encode_png_up(arr: np.ndarray, level: int = 1) -> bytes:
     filt[:, 0] = 2  # Up
     filt[0, 1:] = rows[0]
     np.subtract(rows[1:], rows[:-1], out=filt[1:, 1:])  # uint8 arithmetic wraps mod 256
-    ct = {1: 0, 3: 2, 4: 6}[C]
+    ct = {n: t for t, n in _CHANNELS.items()}[C]
     ihdr = struct.pack(">IIBBBBB", w, h, 8 * a.dtype.itemsize, ct, 0, 0, 0)
 
     def chunk(typ: bytes, body: bytes) -> bytes:

@@ -53,6 +53,23 @@ def test_continuous_texture_has_ratio_one_and_a_step_shows():
     assert r2["seam"] == pytest.approx(0.2, abs=r["seam"] + 0.005) and r2["ratio"] > 10
 
 
+def test_half_float_planes_measure_as_their_float32_values():
+    """seam_ratio on half-float planes (neighbours gathered and weighted in float32, no
+    float32 copy of the planes) gives what it gives on the same values as float32
+    (OpenCV's remap; the samples sit on half-texel offsets, where its 1/32-texel weights
+    are exact), weights included."""
+    V, F, uv, FU = _strip()
+    tm, tex = _texture(V, F, uv, FU, 256, lambda P: np.stack([P[:, 0] / 20, P[:, 1] / 10, 0.5 + 0 * P[:, 0]], 1))
+    right = (np.arange(256)[None, :] > 128) & np.ones((256, 1), bool)
+    planes = np.moveaxis(tex + 0.2 * right[:, :, None], 2, 0).astype(np.float16)
+    w = np.ones((256, 256), np.float16)
+    a = seam_ratio(planes.astype(np.float32), F, FU, uv, per_edge=16, weight=w.astype(np.float32),
+                   channels_first=True)
+    b = seam_ratio(planes, F, FU, uv, per_edge=16, weight=w, channels_first=True)
+    assert b["n"] == a["n"] == 16 and b["ratio"] > 10
+    assert b["seam"] == pytest.approx(a["seam"], rel=1e-5) and b["near"] == pytest.approx(a["near"], rel=1e-4)
+
+
 def test_owner_as_texel_map_equals_the_owner_image():
     """seam_ratio with ``owner=`` the texel map (looked up at the samples) gives the same
     result as with the dense triangle-owner image, and keeps every pair of the strip

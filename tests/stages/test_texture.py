@@ -392,3 +392,13 @@ def test_flicker_means_from_the_preview_equal_direct_block_means():
     via = _stats_rgb(planes, downsample(planes, 16), 8)
     assert direct.shape == via.shape == (8, 8, 3)
     np.testing.assert_allclose(via, direct, rtol=1e-6)
+
+
+def test_coverage_threshold_on_half_bits_equals_the_float_compare():
+    """_above (a uint16 compare of half-float coverage) equals ``alpha > x`` on every
+    finite non-negative half, for thresholds that are and are not halves themselves."""
+    from stages.texture import _above
+
+    alpha = np.arange(0x7C00, dtype=np.uint16).view(np.float16)
+    for x in (0.999, 0.5, 0.99951171875, 1e-3):
+        assert np.array_equal(_above(alpha, x), alpha > x), x
