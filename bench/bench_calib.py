@@ -316,7 +316,7 @@ def main(data: Path | None = None) -> dict:
     from calib.solve import solve_rig
     from calib.stage import Config, detect_session, read_session, _median_depth
     from calib.uncertainty import grid_pixels
-    from capture_pipeline.testing import DirFolder
+    from capture_pipeline.engine.testing import DirFolder
     from fixtures.assets import speech_wav
     from fixtures.cache import cached_synth
 

@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def bench_hash(size_mib: int = 1024) -> dict:
-    from capture_pipeline.hashing import digest_file
+    from capture_pipeline.store.hashing import digest_file
 
     d = Path(tempfile.mkdtemp())
     f = d / "blob.bin"

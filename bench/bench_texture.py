@@ -107,8 +107,8 @@ def _add_audio(d: Path) -> Path:
 def run_texture(d: Path, st, ov: dict, force: tuple = ()):
     """Run the texture stage (and what it needs) on a bench input folder; returns the
     artifact and the stage's per-part timings (from the run's event log)."""
-    from capture_pipeline.events import EventLog
-    from capture_pipeline.standalone import run_standalone
+    from capture_pipeline.engine.events import EventLog
+    from capture_pipeline.engine.standalone import run_standalone
 
     ev = EventLog(None, progress=False)
     view, _ = run_standalone("texture", _raws(d), store=st, overrides=ov, events=ev, force=force)
@@ -133,7 +133,7 @@ def _linear(srgb8: np.ndarray) -> np.ndarray:
 
 
 def _gt_metrics(tex: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> dict:
-    from capture_pipeline.seams import masked_psnr, masked_ssim
+    from capture_pipeline.imaging.seams import masked_psnr, masked_ssim
 
     return {"psnr_db": round(masked_psnr(tex, gt, mask), 3), "ssim": round(masked_ssim(tex, gt, mask), 4)}
 
@@ -143,9 +143,9 @@ def run_open3d(d: Path, tex_size: int) -> tuple[np.ndarray, dict]:
     import cv2
     import open3d as o3d
 
-    from capture_pipeline.blend import colour_correct
+    from capture_pipeline.imaging.blend import colour_correct
     from capture_pipeline.exchange.images import read_image, to_srgb8
-    from capture_pipeline.projection import parse_rig
+    from capture_pipeline.geometry.projection import parse_rig
 
     rig = parse_rig(json.loads((d / "rig" / "rig.json").read_text()))
     t0 = time.perf_counter()
@@ -187,7 +187,7 @@ def run_open3d(d: Path, tex_size: int) -> tuple[np.ndarray, dict]:
 def bench_peer(store_dir: Path) -> dict:
     from capture_pipeline.exchange.images import decode_image
     from capture_pipeline.store import Store
-    from capture_pipeline.testing import run_stage
+    from capture_pipeline.engine.testing import run_stage
 
     R = 1024
     d = make_inputs(8, 0.25, R)
@@ -198,7 +198,7 @@ def bench_peer(store_dir: Path) -> dict:
     run_stage("import_meshes", {"meshes": d / "meshes"}, st)
     run_stage("ingest", {"capture": d / "capture"}, st)
     run_stage("import_rig", {"rig_dir": d / "rig"}, st)
-    import capture_pipeline.texel_map as tmod
+    import capture_pipeline.geometry.texel_map as tmod
     tmod._MEMO.clear()
     t0 = time.perf_counter()
     v, tim1 = run_texture(d, st, ov)  # builds (and stores) the texel map
@@ -213,7 +213,7 @@ def bench_peer(store_dir: Path) -> dict:
     o3d_lin = _linear(o3d_tex8)  # its albedo has our orientation (row 0 = top, v = 1)
     m_ours, m_o3d = _gt_metrics(tex, gt, mask), _gt_metrics(o3d_lin, gt, mask)
     from capture_pipeline.exchange.mesh import read_obj
-    from capture_pipeline.texel_map import build_texel_map
+    from capture_pipeline.geometry.texel_map import build_texel_map
 
     mo = read_obj((d / "meshes" / "000000.obj").read_bytes(), "000000.obj")
     t0 = time.perf_counter()
@@ -277,7 +277,7 @@ SCALE_RUNS = 3
 def bench_scale(store_dir: Path) -> dict:
     from capture_pipeline.exchange.mesh import read_obj
     from capture_pipeline.store import Store
-    from capture_pipeline.testing import run_stage
+    from capture_pipeline.engine.testing import run_stage
     from stages.texture import Config, texel_maps
 
     t0 = time.perf_counter()

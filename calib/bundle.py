@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 import scipy.sparse as sp
 
-from .intrinsics import MODELS
+from calib.intrinsics import MODELS
 
 N_INTR = 9  # fx, fy, cx, cy, k1, k2, p1, p2, k3
 #: LM damping divisor after a step the quadratic model predicted well (gain ratio > 0.75);

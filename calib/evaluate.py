@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .graph import rotation_mean
-from .uncertainty import grid_pixels, unproject
+from calib.graph import rotation_mean
+from calib.uncertainty import grid_pixels, unproject
 
 
 def _centre(c: dict) -> np.ndarray:

@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import graph
-from .bundle import BAResult, bundle_adjust, rotmat
-from .intrinsics import IntrinsicsFit, calibrate_intrinsics
+from calib import graph
+from calib.bundle import BAResult, bundle_adjust, rotmat
+from calib.intrinsics import IntrinsicsFit, calibrate_intrinsics
 
 
 class DisconnectedCameras(ValueError):

@@ -25,15 +25,15 @@ from capture_pipeline import thresholds as TH
 from capture_pipeline.errors import InputError
 from capture_pipeline.exchange import rig as rigio
 from capture_pipeline.exchange.images import decode_image, srgb_decode
-from capture_pipeline.registry import register
-from capture_pipeline.stage import Raw, Result, Stage, field_doc
+from capture_pipeline.engine.registry import register
+from capture_pipeline.engine.stage import Raw, Result, Stage, field_doc
 
-from . import colour as col
-from . import report as rep
-from .intrinsics import MODELS
-from .solve import CameraFailed, DisconnectedCameras, RigSolution, solve_rig
-from .targets import BoardSpec, detect
-from .uncertainty import projection_difference_implied, projection_uncertainty_frames
+from calib import colour as col
+from calib import report as rep
+from calib.intrinsics import MODELS
+from calib.solve import CameraFailed, DisconnectedCameras, RigSolution, solve_rig
+from calib.targets import BoardSpec, detect
+from calib.uncertainty import projection_difference_implied, projection_uncertainty_frames
 
 VERSION = "4"  # 4: batched BA (same optimum to 1e-11 relative), refit after a last-round view rejection; 3: rig in the session's world frame when session.json has one
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")

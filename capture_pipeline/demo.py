@@ -49,14 +49,14 @@ def main(argv: list[str] | None = None) -> int:
     from fixtures.assets import speech_wav  # noqa: PLC0415
     from fixtures.cache import cached_synth  # noqa: PLC0415
 
-    from . import registry  # noqa: PLC0415
-    from . import workspace as wsmod  # noqa: PLC0415
-    from .errors import PipelineError  # noqa: PLC0415
-    from .events import EventLog  # noqa: PLC0415
-    from .executors import make_executor  # noqa: PLC0415
-    from .report.html import Site, render_site  # noqa: PLC0415
-    from .report_data import pages_from_status  # noqa: PLC0415
-    from .runner import Runner  # noqa: PLC0415
+    from capture_pipeline.engine import registry  # noqa: PLC0415
+    from capture_pipeline.engine import workspace as wsmod  # noqa: PLC0415
+    from capture_pipeline.errors import PipelineError  # noqa: PLC0415
+    from capture_pipeline.engine.events import EventLog  # noqa: PLC0415
+    from capture_pipeline.engine.executors import make_executor  # noqa: PLC0415
+    from capture_pipeline.report.html import Site, render_site  # noqa: PLC0415
+    from capture_pipeline.report.data import pages_from_status  # noqa: PLC0415
+    from capture_pipeline.engine.runner import Runner  # noqa: PLC0415
 
     out = Path(args.out).absolute()
     params = dict(DEMO_SYNTH, frames=args.frames, scale=args.scale, cameras=args.cameras,

@@ -20,7 +20,7 @@ os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPAT
 @pytest.fixture
 def toy(monkeypatch):
     """Registry with the toy stages only (built-in stages not loaded)."""
-    from capture_pipeline import registry
+    from capture_pipeline.engine import registry
 
     saved, saved_loaded = dict(registry._STAGES), registry._loaded
     registry._STAGES.clear()

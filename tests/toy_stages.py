@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from capture_pipeline.errors import InputError
-from capture_pipeline.registry import register
-from capture_pipeline.stage import Chunked, Input, Raw, Result, Stage, field_doc
+from capture_pipeline.engine.registry import register
+from capture_pipeline.engine.stage import Chunked, Input, Raw, Result, Stage, field_doc
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from capture_pipeline.errors import InputError
 
 _SUBTYPES = {16: "PCM_16", 24: "PCM_24"}
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import InputError
+from capture_pipeline.errors import InputError
 
 PathLike = str | os.PathLike
 
@@ -186,8 +186,8 @@ def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half"
                          f"{len(names)} names")
     if pixel_type == "half" and planes.dtype == np.float16:
         chans = {name: np.ascontiguousarray(planes[i]) for i, name in enumerate(names)}
-    elif pixel_type == "half":  # numpy's astype bits, compiled (capture_pipeline.half)
-        from capture_pipeline.half import to_half  # noqa: PLC0415
+    elif pixel_type == "half":  # numpy's astype bits, compiled (capture_pipeline.imaging.half)
+        from capture_pipeline.imaging.half import to_half  # noqa: PLC0415
 
         chans = {name: to_half(planes[i]) for i, name in enumerate(names)}
     else:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
+from capture_pipeline.errors import InputError
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ import xml.etree.ElementTree as ET
 import cv2
 import numpy as np
 
-from ..errors import InputError
+from capture_pipeline.errors import InputError
 
 IDENTITY_COLOUR = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]]
 

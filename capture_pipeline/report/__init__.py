@@ -1,5 +1,5 @@
 """Static HTML QA reports of stored stage results (see :mod:`capture_pipeline.report.html`)."""
 
-from .html import Page, Site, render_single, render_site, slug
+from capture_pipeline.report.html import Page, Site, render_single, render_site, slug
 
 __all__ = ["Page", "Site", "render_site", "render_single", "slug"]

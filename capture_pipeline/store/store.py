@@ -28,9 +28,9 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from ..errors import StoreError
-from ..hashing import HashCache, canonical_json, digest_bytes, digest_file
-from .backend import Backend, LocalBackend, open_backend
+from capture_pipeline.errors import StoreError
+from capture_pipeline.store.hashing import HashCache, canonical_json, digest_bytes, digest_file
+from capture_pipeline.store.backend import Backend, LocalBackend, open_backend
 
 MANIFEST_FORMAT = 1
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from capture_pipeline.camera import look_at, project
+from capture_pipeline.geometry.camera import look_at, project
 from calib.bundle import rotmat
 
 

@@ -14,7 +14,7 @@ from calib.solve import DisconnectedCameras, solve_rig
 from calib.targets import BoardSpec
 from capture_pipeline.exchange.rig import camera_entry
 
-from .simrig import make_observations, make_rig
+from tests.calib.simrig import make_observations, make_rig
 
 SPEC = BoardSpec("charuco", 10, 8, 25.0, 18.0)
 OBJ = SPEC.object_points()
@@ -183,7 +183,7 @@ def test_frames_projection_uncertainty_matches_monte_carlo():
     over re-calibrations with fresh pixel noise: the median ratio of the observed to the
     predicted worst-direction sigma over the image is within [0.6, 1.6] (12 trials)."""
     from calib.uncertainty import grid_pixels, projection_uncertainty_frames, unproject
-    from capture_pipeline.camera import project
+    from capture_pipeline.geometry.camera import project
 
     cams = make_rig(3, seed=11)
     clean, board = make_observations(cams, OBJ, n_poses=30, noise_px=0.0, seed=12)

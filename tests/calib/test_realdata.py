@@ -18,7 +18,7 @@ from calib.intrinsics import calibrate_intrinsics
 from calib.stage import Config, calibrate_session, run
 from calib.targets import BoardSpec, detect
 from capture_pipeline import thresholds as TH
-from capture_pipeline.testing import DirFolder
+from capture_pipeline.engine.testing import DirFolder
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "realdata" / "opencv_samples"
 CHESS = BoardSpec("chessboard", 10, 7, 25.0)  # 9x6 inner corners, 25 mm squares

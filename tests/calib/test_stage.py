@@ -1,5 +1,5 @@
 """The calibrate stage on session folders: bad input fails with one line naming the
-camera and the cause; a run through the engine (capture_pipeline.testing.run_stage)
+camera and the cause; a run through the engine (capture_pipeline.engine.testing.run_stage)
 stores the rig and its exports."""
 
 import json
@@ -10,9 +10,9 @@ import pytest
 
 from calib.stage import Config, run
 from capture_pipeline.errors import InputError
-from capture_pipeline.testing import DirFolder
+from capture_pipeline.engine.testing import DirFolder
 
-from .test_realdata import make_session
+from tests.calib.test_realdata import make_session
 
 FAST = Config(cross_validate=False)
 
@@ -110,7 +110,7 @@ def test_two_views_that_disagree_are_both_rejected(tmp_path):
 
 
 def test_stage_runs_through_the_engine(tmp_path):
-    from capture_pipeline.testing import run_stage
+    from capture_pipeline.engine.testing import run_stage
     sess = make_session(tmp_path / "s")
     view = run_stage("calibrate", raws={"session": sess}, store=tmp_path / "store",
                      overrides={"calibrate": {"cross_validate": False}})

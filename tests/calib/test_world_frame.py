@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from capture_pipeline.errors import InputError
-from capture_pipeline.testing import DirFolder
+from capture_pipeline.engine.testing import DirFolder
 
 pytestmark = pytest.mark.slow
 
@@ -37,7 +37,7 @@ def test_calibrated_rig_is_in_the_ground_truth_world_frame(data):
     the GT cameras put them: what texturing needs.  (Optical axes alone may differ by a
     few tenths of a degree, traded against the principal point; see issue 4's notes.)"""
     from calib.stage import Config, run
-    from capture_pipeline.camera import project
+    from capture_pipeline.geometry.camera import project
 
     r = run({"session": DirFolder(data / "session")}, Config(cross_validate=False))
     rig = json.loads(r._members["rig.json"]["data"])

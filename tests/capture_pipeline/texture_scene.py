@@ -2,7 +2,7 @@
 
 Independent of the texture code paths it checks: images are rendered by ray casting
 (open3d RaycastingScene, one ray per pixel through the distorted camera model via
-``capture_pipeline.camera.pixel_rays``) and the texture is looked up by interpolated UV,
+``capture_pipeline.geometry.camera.pixel_rays``) and the texture is looked up by interpolated UV,
 so visibility, projection and blending are all compared against an independent truth.
 
 The ground-truth texture is a solid texture of the generic rest-pose position (so it is
@@ -17,11 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capture_pipeline.blend import sample
-from capture_pipeline.camera import pixel_rays, scale_intrinsics
-from capture_pipeline.projection import RigCamera
-from capture_pipeline.texel_map import build_texel_map, interpolate
-from capture_pipeline.uv import uv_to_pixel
+from capture_pipeline.imaging.blend import sample
+from capture_pipeline.geometry.camera import pixel_rays, scale_intrinsics
+from capture_pipeline.geometry.projection import RigCamera
+from capture_pipeline.geometry.texel_map import build_texel_map, interpolate
+from capture_pipeline.geometry.uv import uv_to_pixel
 
 
 @dataclass

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import pytest
 
-from capture_pipeline import workspace as wsmod
-from capture_pipeline.executors import make_executor
-from capture_pipeline.runner import Runner
+from capture_pipeline.engine import workspace as wsmod
+from capture_pipeline.engine.executors import make_executor
+from capture_pipeline.engine.runner import Runner
 
 pytestmark = pytest.mark.slow
 

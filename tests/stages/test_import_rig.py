@@ -13,9 +13,9 @@ import pytest
 
 from capture_pipeline.errors import ConfigError, InputError
 from capture_pipeline.exchange import rig as rigio
-from capture_pipeline.projection import parse_rig
+from capture_pipeline.geometry.projection import parse_rig
 from capture_pipeline.store import Store
-from capture_pipeline.testing import run_stage
+from capture_pipeline.engine.testing import run_stage
 from tests.conftest import store_snapshot
 
 from stages.import_rig import correction_from_response

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from capture_pipeline.camera import look_at, project
+from capture_pipeline.geometry.camera import look_at, project
 from capture_pipeline.errors import InputError
 from capture_pipeline.exchange import rig as rx
 

@@ -11,7 +11,7 @@ import pytest
 
 from capture_pipeline.report.html import render_single, render_site, slug
 
-from .cdp import Browser, find_chromium
+from tests.capture_pipeline.report.cdp import Browser, find_chromium
 
 pytestmark = pytest.mark.browser
 

@@ -14,7 +14,7 @@ import pytest
 from capture_pipeline.report.html import (MAX_TABLE_ROWS, Page, Site, fmt, fmt_size, page_files,
                                           render_single, render_site, slug)
 
-from .conftest import ODD_ID, RIG_ARTIFACT, SCRIPT_LABEL, Elements, build_site
+from tests.capture_pipeline.report.conftest import ODD_ID, RIG_ARTIFACT, SCRIPT_LABEL, Elements, build_site
 
 
 def tree(root: Path) -> dict[str, bytes]:

@@ -1,0 +1,311 @@
+"""The ``capture-pipeline`` command line.
+
+Workspace commands: ``init``, ``run``, ``status``, ``report``; store commands: ``show``,
+``checkout``, ``verify``, ``gc``; stages on their own: ``ingest``, ``calibrate``,
+``texture``; the simulator: ``synth``.  Every :class:`PipelineError` is caught here,
+printed as one line and turned into its exit code (2 for bad config or input).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from capture_pipeline.errors import ConfigError, PipelineError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="LightStage captures -> 4D talking-head datasets (content-addressed stages).")
+
+StoreOpt = typer.Option(None, "--store", help="store folder or s3:// URL (default: workspace's, or "
+                        "$CAPTURE_PIPELINE_STORE, or ~/.cache/capture-pipeline/store)")
+
+
+def _echo(msg: str) -> None:
+    typer.echo(msg)
+
+
+def _store(url: Optional[str]):
+    from capture_pipeline.engine.standalone import default_store_url  # noqa: PLC0415
+    from capture_pipeline.store import Store  # noqa: PLC0415
+
+    return Store(url or default_store_url())
+
+
+def _ws_store(workspace: Optional[Path], store: Optional[str]):
+    if workspace is not None:
+        from capture_pipeline.engine import workspace as wsmod  # noqa: PLC0415
+        from capture_pipeline.store import Store  # noqa: PLC0415
+
+        ws = wsmod.load(workspace, check_paths=False)
+        return Store(store or ws.store_url)
+    return _store(store)
+
+
+# ------------------------------------------------------------------ workspace commands
+@app.command()
+def init(root: Path = typer.Argument(..., help="workspace folder to create"),
+         session: Optional[Path] = typer.Option(None, help="a rig calibration session folder (rig 'rig01')"),
+         capture: Optional[Path] = typer.Option(None, help="a subject capture folder (subject 'subj01')"),
+         meshes: Optional[Path] = typer.Option(None, help="an external mesh sequence for that subject"),
+         rig_dir: Optional[Path] = typer.Option(None, "--rig-dir", help="an exported rig to import instead of calibrating"),
+         force: bool = typer.Option(False, help="overwrite an existing workspace.toml")):
+    """Create a workspace (workspace.toml) and say what to run next."""
+    from capture_pipeline.engine import workspace as wsmod  # noqa: PLC0415
+
+    rigs, subjects = {}, {}
+    if session or rig_dir:
+        rigs["rig01"] = {k: str(Path(v).absolute()) for k, v in (("session", session), ("rig_dir", rig_dir)) if v}
+    if capture:
+        subjects["subj01"] = {"capture": str(capture.absolute())}
+        if rigs:
+            subjects["subj01"]["rig"] = "rig01"
+        if meshes:
+            subjects["subj01"]["meshes"] = str(meshes.absolute())
+    p = wsmod.init(root, rigs, subjects, force=force)
+    _echo(f"wrote {p}\nnext: capture-pipeline run --workspace {root}")
+
+
+def _runner(workspace: Path, executor: Optional[str], workers: Optional[int], scheduler: Optional[str],
+            progress: bool = True):
+    from capture_pipeline.engine import workspace as wsmod  # noqa: PLC0415
+    from capture_pipeline.engine.events import EventLog  # noqa: PLC0415
+    from capture_pipeline.engine.executors import NAMES, make_executor  # noqa: PLC0415
+    from capture_pipeline.engine.runner import Runner  # noqa: PLC0415
+
+    if executor is not None and executor not in NAMES:
+        raise ConfigError(f"--executor: expected one of {', '.join(NAMES)}, found '{executor}'")
+    ws = wsmod.load(workspace)
+    ex = make_executor(executor or ws.executor, workers if workers is not None else ws.workers, scheduler)
+    ev = EventLog(ws.log_dir / "events.jsonl", progress=None if progress else False)
+    return Runner(ws, executor=ex, events=ev)
+
+
+@app.command()
+def run(workspace: Path = typer.Option(..., "--workspace", "-w", help="workspace folder"),
+        subject: Optional[List[str]] = typer.Option(None, "--subject", "-s", help="only these subjects (repeatable)"),
+        until: Optional[str] = typer.Option(None, help="run this stage and what it needs"),
+        only: Optional[str] = typer.Option(None, help="run only this stage (its inputs must be done)"),
+        force: Optional[List[str]] = typer.Option(None, help="recompute this stage even if cached (repeatable)"),
+        executor: Optional[str] = typer.Option(None, help="serial | process | dask"),
+        scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address (else a LocalCluster)"),
+        workers: Optional[int] = typer.Option(None, help="worker processes (0 = all cores)")):
+    """Run what is missing, in topological order; cache hits are skipped."""
+    r = _runner(workspace, executor, workers, scheduler)
+    # validate names before anything runs
+    for name in [until, only, *(force or [])]:
+        if name is not None and name not in r.stages:
+            raise ConfigError(f"unknown stage '{name}'; known stages: {', '.join(sorted(r.stages))}")
+    try:
+        done = r.run(subjects=subject or None, until=until, only=only, force=tuple(force or ()))
+    finally:
+        r.executor.close()
+    hits = sum(1 for e in r.events.events if e["event"] == "cache_hit")
+    _echo(f"{len(done)} node(s) done ({hits} cached); log: {r.events.path}")
+
+
+@app.command()
+def status(workspace: Path = typer.Option(..., "--workspace", "-w"),
+           subject: Optional[List[str]] = typer.Option(None, "--subject", "-s")):
+    """Per rig/subject and stage: done (cache hit), stale or missing, with artifact ids."""
+    from rich.console import Console  # noqa: PLC0415
+    from rich.table import Table  # noqa: PLC0415
+
+    r = _runner(workspace, "serial", 1, None, progress=False)
+    t = Table(title=f"status of {workspace}")
+    for c in ("owner", "stage", "status", "artifact"):
+        t.add_column(c)
+    colours = {"done": "green", "stale": "yellow", "missing": "red"}
+    for s in r.status(subject or None):
+        t.add_row(f"{s.node.level}/{s.node.owner}", s.node.stage,
+                  f"[{colours.get(s.status, 'white')}]{s.status}[/]", (s.artifact_id or "-")[:16])
+    Console(width=120).print(t)
+
+
+@app.command()
+def report(workspace: Path = typer.Option(..., "--workspace", "-w"),
+           out: Optional[Path] = typer.Option(None, help="output folder (default <workspace>/reports)")):
+    """Render the static HTML report (index + one page per stage per rig/subject)."""
+    from capture_pipeline.report.html import Site, render_site  # noqa: PLC0415
+    from capture_pipeline.report.data import pages_from_status  # noqa: PLC0415
+
+    r = _runner(workspace, "serial", 1, None, progress=False)
+    states = r.status()
+    versions = {n: s.version for n, s in r.stages.items()}
+    pages = pages_from_status(r.store, states, versions)
+    order = [n for n in r.stages if any(s.node.stage == n for s in states)]
+    index = render_site(Site(title=f"capture-pipeline report: {r.ws.root.name}", stages=order,
+                             pages=pages, workspace=str(r.ws.root)), out or r.ws.report_dir)
+    _echo(str(index))
+
+
+# ------------------------------------------------------------------ store commands
+@app.command()
+def show(ref: str = typer.Argument(..., help="ref name (subject/<id>/<stage>) or artifact id"),
+         workspace: Optional[Path] = typer.Option(None, "--workspace", "-w"), store: Optional[str] = StoreOpt):
+    """Print an artifact's manifest."""
+    st = _ws_store(workspace, store)
+    aid = st.resolve(ref)
+    m = st.get_manifest(aid)
+    _echo(json.dumps({"id": aid, **m}, indent=2, sort_keys=True))
+
+
+@app.command()
+def checkout(ref: str, out: Path, workspace: Optional[Path] = typer.Option(None, "--workspace", "-w"),
+             store: Optional[str] = StoreOpt):
+    """Write an artifact's members out as ordinary files (EXR, PNG, OBJ, JSON, npy)."""
+    from capture_pipeline.store.checkout import checkout as do_checkout  # noqa: PLC0415
+
+    st = _ws_store(workspace, store)
+    files = do_checkout(st.view(st.resolve(ref)), out)
+    _echo(f"{len(files)} file(s) written to {out}")
+
+
+@app.command()
+def verify(workspace: Optional[Path] = typer.Option(None, "--workspace", "-w"), store: Optional[str] = StoreOpt,
+           sample: Optional[int] = typer.Option(None, help="re-hash only N randomly chosen blobs"),
+           repair: bool = typer.Option(False, help="delete corrupt blobs so the next run recomputes them")):
+    """Re-hash blobs and report every corrupt or missing one (exit 1 if any)."""
+    st = _ws_store(workspace, store)
+    rep = st.verify(sample=sample)
+    for d in rep.missing:
+        _echo(f"missing {d}")
+    for d in rep.corrupt:
+        _echo(f"corrupt {d}")
+        if repair:
+            st.delete_blob(d)
+    for p in rep.changed_raw:
+        _echo(f"changed raw file {p}")
+    _echo(f"checked {rep.checked} blob(s): {len(rep.missing)} missing, {len(rep.corrupt)} corrupt,"
+          f" {len(rep.changed_raw)} raw file(s) changed")
+    if not rep.ok:
+        raise typer.Exit(1)
+
+
+@app.command()
+def gc(workspace: Optional[Path] = typer.Option(None, "--workspace", "-w"), store: Optional[str] = StoreOpt,
+       yes: bool = typer.Option(False, "--yes", help="really delete (default: dry run)")):
+    """Mark from refs, sweep the rest (dry run unless --yes)."""
+    st = _ws_store(workspace, store)
+    r = st.gc(dry_run=not yes)
+    verb = "would delete" if r["dry_run"] else "deleted"
+    _echo(f"{verb} {r['objects']} object(s) ({r['bytes']} bytes), {r['actions']} action entr(ies),"
+          f" {r['temp_files']} temp file(s)")
+
+
+@app.command("stages")
+def list_stages():
+    """List the registered stages, their inputs and config fields."""
+    from capture_pipeline.engine import registry  # noqa: PLC0415
+    import dataclasses  # noqa: PLC0415
+
+    for name, st in registry.all_stages().items():
+        ins = ", ".join(getattr(i, "kind", None) and f"raw:{i.kind}" or f"{i.name}<-{'|'.join(i.sources)}"
+                        for i in st.inputs)
+        _echo(f"{name} (v{st.version}, {st.level}{', chunked' if st.chunked else ''}): {ins}")
+        for f in dataclasses.fields(st.config):
+            _echo(f"    {f.name} = {f.default!r}  {f.metadata.get('doc', '')}")
+
+
+# ------------------------------------------------------------------ stages on their own
+def _parse_set(items: Optional[List[str]], stage: str) -> dict:
+    out: dict = {}
+    for it in items or []:
+        if "=" not in it:
+            raise ConfigError(f"--set {it}: expected KEY=VALUE")
+        k, v = it.split("=", 1)
+        try:
+            import tomllib  # noqa: PLC0415
+
+            val = tomllib.loads(f"x = {v}")["x"]
+        except Exception:
+            val = v
+        out[k.strip()] = val
+    return {stage: out} if out else {}
+
+
+def _standalone(stage: str, raws: dict, out: Optional[Path], store: Optional[str],
+                overrides: dict, force: bool = False) -> None:
+    from capture_pipeline.store.checkout import checkout as do_checkout  # noqa: PLC0415
+    from capture_pipeline.engine.events import EventLog  # noqa: PLC0415
+    from capture_pipeline.engine.executors import make_executor  # noqa: PLC0415
+    from capture_pipeline.report.data import page_for  # noqa: PLC0415
+    from capture_pipeline.engine.standalone import run_standalone  # noqa: PLC0415
+
+    st = _store(store)
+    ex = make_executor("process")
+    try:
+        view, runner = run_standalone(stage, raws, store=st, overrides=overrides, executor=ex,
+                                      events=EventLog(None), force=(stage,) if force else ())
+    finally:
+        ex.close()
+    hit = any(e["event"] == "cache_hit" and e["node"].endswith("/" + stage) for e in runner.events.events)
+    m = view.manifest
+    for k, mt in m.get("qa", {}).get("metrics", {}).items():
+        if mt.get("headline") or mt.get("ok") is False:
+            flag = "" if mt.get("ok") is not False else "  <-- exceeds threshold"
+            _echo(f"  {k}: {mt['value']} {mt.get('unit', '')}{flag}")
+    _echo(f"{stage}: artifact {view.id[:16]} ({'cache hit' if hit else 'computed'}), store {st.url}")
+    if out is not None:
+        from capture_pipeline.report.html import render_single  # noqa: PLC0415
+
+        files = do_checkout(view, out)
+        page = page_for(st, "subject" if runner.stages[stage].level == "subject" else "rig",
+                        "adhoc", stage, "done", view.id)
+        idx = render_single(page, out / "report")
+        _echo(f"{len(files)} file(s) written to {out}; report: {idx}")
+
+
+@app.command()
+def ingest(capture_dir: Path, out: Optional[Path] = typer.Option(None, help="write the artifact's files here"),
+           store: Optional[str] = StoreOpt, set_: Optional[List[str]] = typer.Option(None, "--set", help="config KEY=VALUE")):
+    """Validate a capture folder and index it (report; cache hit the second time)."""
+    _standalone("ingest", {"capture": capture_dir}, out, store, _parse_set(set_, "ingest"))
+
+
+@app.command()
+def calibrate(session_dir: Path, out: Path = typer.Option(..., help="write the rig's exports and report here"),
+              store: Optional[str] = StoreOpt, set_: Optional[List[str]] = typer.Option(None, "--set", help="config KEY=VALUE")):
+    """Calibrate a rig from a calibration session folder."""
+    _standalone("calibrate", {"session": session_dir}, out, store, _parse_set(set_, "calibrate"))
+
+
+@app.command()
+def texture(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (COLMAP text model or rig.json)"),
+            meshes: Path = typer.Option(..., help="folder of per-frame OBJ/PLY meshes in the template topology"),
+            out: Path = typer.Option(..., help="output folder (one EXR + PNG preview per frame)"),
+            resolution: Optional[int] = typer.Option(None, help="texture size (512 ... 8192)"),
+            frames: Optional[str] = typer.Option(None, help="frame range A:B (B exclusive)"),
+            gt_textures: Optional[Path] = typer.Option(None, "--gt-textures",
+                                                       help="ground-truth textures <frame>.exr (synthetic captures' gt/textures): adds an error map and PSNR/SSIM to the report"),
+            store: Optional[str] = StoreOpt, set_: Optional[List[str]] = typer.Option(None, "--set", help="config KEY=VALUE")):
+    """Project the views into the template's UV layout for every frame."""
+    ov = _parse_set(set_, "texture")
+    t = ov.setdefault("texture", {})
+    if resolution is not None:
+        t["resolution"] = resolution
+    if frames is not None:
+        try:
+            a, b = (int(x) for x in frames.split(":"))
+        except ValueError:
+            raise ConfigError(f"--frames {frames}: expected A:B with integers") from None
+        t["frames"] = [a, b]
+    raws = {"capture": capture_dir, "rig_dir": rig, "meshes": meshes, "gt_textures": gt_textures}
+    _standalone("texture", raws, out, store, ov)
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
+    try:
+        app()  # click handles usage errors itself (exit status 2)
+    except PipelineError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        sys.exit(exc.exit_code)
+
+
+if __name__ == "__main__":
+    main()

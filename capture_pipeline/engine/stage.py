@@ -1,0 +1,297 @@
+"""The stage contract: what a stage module declares and what it gets and returns.
+
+A stage module holds a frozen, documented ``Config`` dataclass, a ``VERSION`` string
+(bump it whenever results change) and a pure ``run(inputs, config) -> Result``; it
+registers itself with :func:`capture_pipeline.engine.registry.register`.  The runner does all
+I/O: stages receive :class:`Inputs` (read-only views of input artifacts and raw input
+folders, addressed by member name or relative file name, never by path) and return a
+:class:`Result` (arrays, JSON, encoded files, QA metrics, tables and figures) that the
+runner turns into an artifact.
+
+Chunked stages (``Chunked``) map over frame ranges: the runner calls ``run_chunk`` once
+per chunk (possibly in another process or on another machine, with only artifact ids
+and the range passed along) and ``finalize`` once with views of all chunk artifacts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+from dataclasses import dataclass, field
+from typing import Any, Callable, Literal, Protocol
+
+import numpy as np
+
+from capture_pipeline.errors import ConfigError
+
+Level = Literal["rig", "subject"]
+
+
+# ---------------------------------------------------------------- declarations
+
+@dataclass(frozen=True)
+class Input:
+    """An input slot filled by the output of another stage.
+
+    ``sources`` lists candidate stage names in order of preference; the runner takes the
+    first one that can run for this rig/subject (e.g. ``("track", "import_meshes")``:
+    tracked meshes when tracking exists and is configured, else an external sequence).
+    A subject-level stage may name a rig-level stage: it gets the subject's rig's.
+    """
+
+    name: str
+    sources: tuple[str, ...] = ()
+    optional: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.sources:
+            object.__setattr__(self, "sources", (self.name,))
+
+
+@dataclass(frozen=True)
+class Raw:
+    """An input slot filled by a raw folder or file named in the workspace.
+
+    ``kind`` is the workspace key (``capture``, ``session``, ``meshes``, ``rig_dir``,
+    ``registration``, ``template``).  The runner hashes its files once (hash cache) and
+    hands the stage a :class:`RawFolder`.
+    """
+
+    kind: str
+    optional: bool = False
+
+    @property
+    def name(self) -> str:
+        return self.kind
+
+
+@dataclass(frozen=True)
+class Chunked:
+    """How a stage maps over frame chunks.
+
+    ``n_frames(inputs, config)`` gives the frame count; ``run_chunk(inputs, config,
+    frames)`` computes one ``range`` of frames and returns a Result whose member names
+    are unique across chunks (e.g. ``textures/000123.exr``); ``finalize(inputs, config,
+    chunks)`` gets :class:`ArtifactView` s of the chunk artifacts in frame order and
+    returns the summary members and metrics.  The stage's artifact holds the union.
+    """
+
+    n_frames: Callable[["Inputs", Any], int]
+    run_chunk: Callable[["Inputs", Any, range], "Result"]
+    finalize: Callable[["Inputs", Any, list["ArtifactView"]], "Result"] | None = None
+    chunk_frames: int = 60
+
+
+@dataclass(frozen=True)
+class Stage:
+    """A registered stage.  ``run`` is required unless ``chunked`` is given."""
+
+    name: str
+    level: Level
+    inputs: tuple[Input | Raw, ...]
+    config: type
+    version: str
+    run: Callable[["Inputs", Any], "Result"] | None = None
+    chunked: Chunked | None = None
+    doc: str = ""
+    module: str = ""
+
+    def __post_init__(self) -> None:
+        if (self.run is None) == (self.chunked is None):
+            raise TypeError(f"stage {self.name}: give exactly one of run= or chunked=")
+        if not dataclasses.is_dataclass(self.config):
+            raise TypeError(f"stage {self.name}: config must be a dataclass")
+        if not self.config.__dataclass_params__.frozen:  # type: ignore[attr-defined]
+            raise TypeError(f"stage {self.name}: config dataclass must be frozen")
+
+
+# ---------------------------------------------------------------- configs
+
+def config_to_dict(cfg: Any) -> dict:
+    """A config dataclass as plain JSON types (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def config_from_dict(cls: type, data: dict, where: str) -> Any:
+    """Build a frozen config from overrides, checking names and types.
+
+    ``where`` names the origin (``workspace.toml [stages.texture]``) for error messages.
+    """
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in fields:
+            raise ConfigError(f"{where}: unknown key '{key}'; expected one of {sorted(fields)}")
+        default = _default_of(fields[key])
+        kwargs[key] = _coerce(value, default, f"{where}.{key}")
+    try:
+        cfg = cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+    return cfg
+
+
+def _default_of(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    return None
+
+
+def _coerce(value: Any, default: Any, where: str) -> Any:
+    if default is None:
+        return value
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, found {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, found {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, found {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, found {value!r}")
+        return value
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, found {value!r}")
+        return tuple(value)
+    return value
+
+
+def field_doc(default: Any, doc: str, **kw: Any) -> Any:
+    """``dataclasses.field`` with a ``doc`` string that the CLI and docs show."""
+    return field(default=default, metadata={"doc": doc}, **kw)
+
+
+# ---------------------------------------------------------------- what stages read
+
+class ArtifactView(Protocol):
+    """Read-only view of a stored artifact."""
+
+    id: str
+    manifest: dict
+
+    @property
+    def attrs(self) -> dict: ...
+    def members(self) -> list[str]: ...
+    def bytes(self, name: str) -> bytes: ...
+    def array(self, name: str) -> np.ndarray: ...
+    def json(self, name: str) -> Any: ...
+    def blob(self, digest: str) -> bytes: ...
+
+
+class RawFolder(Protocol):
+    """Read-only view of a raw input folder (a capture, a session, a mesh sequence).
+
+    Files are addressed by their POSIX path relative to the folder.  ``location`` is a
+    human-readable origin used only in error messages.
+    """
+
+    id: str
+    location: str
+
+    def files(self) -> list[str]: ...
+    def exists(self, rel: str) -> bool: ...
+    def read_bytes(self, rel: str) -> bytes: ...
+    def digest(self, rel: str) -> str: ...
+    def size(self, rel: str) -> int: ...
+
+
+class Inputs(dict):
+    """``name -> ArtifactView | RawFolder | None`` for each declared slot."""
+
+    rig_id: str | None = None
+    subject_id: str | None = None
+
+
+# ---------------------------------------------------------------- what stages return
+
+@dataclass
+class Metric:
+    value: float | int | str | bool
+    threshold: float | None = None
+    compare: Literal["<=", ">=", "<", ">", "=="] = "<="
+    unit: str = ""
+    label: str = ""
+    headline: bool = False
+
+    @property
+    def ok(self) -> bool | None:
+        if self.threshold is None or not isinstance(self.value, (int, float)):
+            return None
+        v, t = float(self.value), self.threshold
+        return {"<=": v <= t, ">=": v >= t, "<": v < t, ">": v > t, "==": v == t}[self.compare]
+
+
+@dataclass
+class Result:
+    """What a stage returns.  Build it with the methods; the runner stores it."""
+
+    schema: str
+    schema_version: int = 1
+    attrs: dict = field(default_factory=dict)
+    _members: dict = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
+    tables: dict = field(default_factory=dict)
+    figures: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+    def _add(self, name: str, entry: dict) -> None:
+        if name in self._members:
+            raise ValueError(f"member '{name}' added twice")
+        if name.startswith("/") or ".." in name.split("/") or not name:
+            raise ValueError(f"bad member name '{name}'")
+        self._members[name] = entry
+
+    def array(self, name: str, arr: np.ndarray, units: str = "") -> None:
+        """Store an array (as ``.npy`` bytes; checked out as ``name.npy``)."""
+        arr = np.ascontiguousarray(arr)
+        if arr.dtype == object:
+            raise TypeError(f"member '{name}': object arrays cannot be stored")
+        buf = io.BytesIO()
+        np.save(buf, arr, allow_pickle=False)
+        self._add(name, {"kind": "array", "data": buf.getvalue(), "shape": list(arr.shape),
+                         "dtype": arr.dtype.str, "units": units})
+
+    def json(self, name: str, obj: Any) -> None:
+        """Store a JSON document (canonical: sorted keys, no whitespace)."""
+        data = json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
+                          allow_nan=False).encode()
+        self._add(name, {"kind": "json", "data": data})
+
+    def file(self, name: str, data: bytes, media_type: str = "") -> None:
+        """Store encoded bytes (EXR, PNG, OBJ, WAV...); ``name`` carries the extension."""
+        self._add(name, {"kind": "file", "data": bytes(data), "media_type": media_type})
+
+    def ref(self, name: str, digest: str, size: int) -> None:
+        """Reference a blob already known to the store (e.g. a raw file) without copying."""
+        self._add(name, {"kind": "ref", "digest": digest, "size": int(size)})
+
+    def metric(self, key: str, value: Any, *, threshold: float | None = None,
+               compare: str = "<=", unit: str = "", label: str = "",
+               headline: bool = False) -> None:
+        if isinstance(value, (np.floating, np.integer, np.bool_)):
+            value = value.item()
+        self.metrics[key] = Metric(value, threshold, compare, unit, label, headline)  # type: ignore[arg-type]
+
+    def table(self, key: str, rows: list[dict], caption: str = "") -> None:
+        self.tables[key] = {"caption": caption, "rows": rows}
+
+    def timing(self, key: str, seconds: float) -> None:
+        """Record how long a part took.  Timings go to the run's event log (``chunk_done``
+        / ``stage_end`` events), never into the artifact: artifacts must be the same bytes
+        on every run, and wall time is not."""
+        self.timings[key] = round(float(self.timings.get(key, 0.0)) + float(seconds), 4)
+
+    def figure(self, key: str, png: bytes, caption: str = "") -> None:
+        if not png.startswith(b"\x89PNG"):
+            raise ValueError(f"figure '{key}' is not PNG bytes")
+        self.figures[key] = {"caption": caption, "data": bytes(png)}

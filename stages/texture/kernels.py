@@ -1,0 +1,195 @@
+"""Compiled per-view pass over texels (numba): projection, depth test and view weight.
+
+For one camera and the geometry grid's texels ``P (N, 3)`` float32 mm (world) with unit
+normals ``Nrm (N, 3)``, :func:`view_pass` evaluates in one loop what
+:func:`capture_pipeline.geometry.projection.project`, :func:`capture_pipeline.geometry.visibility.point_visibility`
+and :func:`capture_pipeline.imaging.blend.view_weight` compute with numpy (same formulas, float32,
+the tests hold them equal): the cosine to the camera, the distorted pixel (NaN beyond
+twice the image's half diagonal), the depth test against the camera's z-buffer at the
+nearest buffer pixel with a relative epsilon, the edge distance, and
+
+``w = cos^(k+1) * ((f / z) / ref)^(2 p) * smoothstep(edge / fade)``, 0 unless visible and
+``cos > cos_limit``; ``trust += cos * smoothstep(edge / fade)`` where ``w > 0``.
+
+Every texel is written by one iteration: results do not depend on the thread count.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from capture_pipeline.jit import njit, prange
+
+
+@njit(cache=True, inline="always")
+def _smoothstep(x):
+    x = min(max(x, np.float32(0)), np.float32(1))
+    return x * x * (np.float32(3) - np.float32(2) * x)
+
+
+@njit(cache=True, inline="always")
+def _pow(x, p):
+    # small integer exponents (the defaults) by multiplication: powf is ~20 ns
+    if p == np.float32(0):
+        return np.float32(1)
+    if p == np.float32(1):
+        return x
+    if p == np.float32(2):
+        return x * x
+    if p == np.float32(3):
+        return x * x * x
+    if p == np.float32(4):
+        return (x * x) * (x * x)
+    return x ** p
+
+
+@njit(cache=True, parallel=True)
+def _view_pass(P, Nrm, texel, C, Rm, t, K, dist, r2_max, depth, edge, scale, eps_rel, cos_limit,
+               cos_power, fp2, ref, fade, focal, w_out, px_out, trust):
+    n = P.shape[0]
+    h, w = depth.shape
+    one = np.float32(1)
+    half = np.float32(0.5)
+    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    for j in prange(n):
+        i = texel[j]
+        X, Y, Z = P[j, 0], P[j, 1], P[j, 2]
+        dx, dy, dz = C[0] - X, C[1] - Y, C[2] - Z
+        cos = (Nrm[j, 0] * dx + Nrm[j, 1] * dy + Nrm[j, 2] * dz) / np.sqrt(dx * dx + dy * dy + dz * dz)
+        if not cos > cos_limit:
+            continue
+        xc = Rm[0, 0] * X + Rm[0, 1] * Y + Rm[0, 2] * Z + t[0]
+        yc = Rm[1, 0] * X + Rm[1, 1] * Y + Rm[1, 2] * Z + t[1]
+        z = Rm[2, 0] * X + Rm[2, 1] * Y + Rm[2, 2] * Z + t[2]
+        if not z > 0:
+            px_out[i, 0] = np.float32(-1e6)
+            px_out[i, 1] = np.float32(-1e6)
+            continue
+        iz = one / z
+        x = xc * iz
+        y = yc * iz
+        r2 = x * x + y * y
+        if not r2 <= r2_max:
+            px_out[i, 0] = np.float32(-1e6)
+            px_out[i, 1] = np.float32(-1e6)
+            continue
+        radial = one + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xy2 = np.float32(2) * x * y
+        xd = x * radial + p1 * xy2 + p2 * (r2 + np.float32(2) * x * x)
+        yd = y * radial + p1 * (r2 + np.float32(2) * y * y) + p2 * xy2
+        u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+        v = K[1, 1] * yd + K[1, 2]
+        px_out[i, 0] = u
+        px_out[i, 1] = v
+        qx = np.rint((u + half) * scale - half)
+        qy = np.rint((v + half) * scale - half)
+        if not (qx >= 0 and qx < w and qy >= 0 and qy < h):
+            continue
+        xi, yi = int(qx), int(qy)
+        if not z <= depth[yi, xi] * (one + eps_rel):
+            continue
+        ed = edge[yi, xi]
+        c = min(max(cos, np.float32(0)), one)
+        s = (focal / z) / ref
+        fade_w = _smoothstep(ed / fade)
+        wt = _pow(c, cos_power + one) * _pow(s, fp2) * fade_w
+        w_out[i] = wt
+        if wt > 0:
+            trust[i] += c * fade_w
+
+
+def view_pass(P: np.ndarray, Nrm: np.ndarray, texel: np.ndarray, cam, maps, *, eps_rel: float,
+              cos_limit: float, cos_power: float, footprint_power: float, ref_scale: float,
+              fade_px: float, w_out: np.ndarray, px_out: np.ndarray, trust: np.ndarray) -> None:
+    """For texels ``P (N, 3)``, ``Nrm (N, 3)`` at flat grid positions ``texel (N,)``, write
+    ``w_out[texel]`` (``(M,)`` weight, 0 = unseen), ``px_out[texel]`` (``(M, 2)``
+    full-resolution pixel, -1e6 where the point does not project) and add to
+    ``trust[texel]`` for one camera ``cam`` (:class:`capture_pipeline.geometry.projection.RigCamera`)
+    with its :class:`capture_pipeline.geometry.visibility.CameraMaps` ``maps``.  Texels that face
+    away (cos <= cos_limit) are left untouched."""
+    N = P.shape[0]
+    M = w_out.shape[0]
+    if P.shape != (N, 3) or Nrm.shape != (N, 3) or texel.shape != (N,) or w_out.shape != (M,) \
+            or px_out.shape != (M, 2) or trust.shape != (M,):
+        raise ValueError(f"view_pass: P {P.shape}, Nrm {Nrm.shape}, texel {texel.shape}, w_out "
+                         f"{w_out.shape}, px_out {px_out.shape}, trust {trust.shape} must be "
+                         "(N, 3), (N, 3), (N,), (M,), (M, 2), (M,)")
+    f32 = np.float32
+    W, H = cam.size
+    r2_max = f32((W / cam.K[0, 0]) ** 2 + (H / cam.K[1, 1]) ** 2)
+    _view_pass(np.ascontiguousarray(P, f32), np.ascontiguousarray(Nrm, f32),
+               np.ascontiguousarray(texel, np.int32), cam.center.astype(f32), cam.R.astype(f32), cam.t.astype(f32), cam.K.astype(f32),
+               np.asarray(cam.dist, f32), r2_max, maps.depth, maps.edge_dist, f32(maps.scale),
+               f32(eps_rel), f32(cos_limit), f32(cos_power), f32(2.0 * footprint_power),
+               f32(ref_scale), f32(max(fade_px, 1e-6)), f32(cam.focal), w_out, px_out, trust)
+
+
+@njit(cache=True, parallel=True)
+def _top_views(W, K, topi, topw, count, wsum):
+    # per texel the K largest of W[:, i] (> 0), best first, ties to the lower view
+    V, n = W.shape
+    for i in prange(n):
+        for k in range(K):
+            topi[k, i] = -1
+            topw[k, i] = 0
+        c = 0
+        s = np.float32(0)
+        for v in range(V):
+            w = W[v, i]
+            if not w > 0:
+                continue
+            c += 1
+            s += w
+            k = min(c, K) - 1
+            if c > K and not w > topw[K - 1, i]:
+                continue
+            while k > 0 and w > topw[k - 1, i]:
+                topi[k, i] = topi[k - 1, i]
+                topw[k, i] = topw[k - 1, i]
+                k -= 1
+            topi[k, i] = v
+            topw[k, i] = w
+        count[i] = min(c, 255)
+        wsum[i] = s
+
+
+def top_views(W: np.ndarray, k: int):
+    """``W (V, N)`` float32 weights -> ``topi (k, N) int16`` (the ``k`` largest positive
+    weights' views, best first, ties to the lower view, -1 past the last), their weights
+    ``(k, N)``, the view count ``(N,) uint8`` (> 0 weights) and the weight sum ``(N,)``."""
+    V, n = W.shape
+    topi = np.empty((k, n), np.int16)
+    topw = np.empty((k, n), np.float32)
+    count = np.empty(n, np.uint8)
+    wsum = np.empty(n, np.float32)
+    _top_views(np.ascontiguousarray(W, np.float32), k, topi, topw, count, wsum)
+    return topi, topw, count, wsum
+
+
+@njit(cache=True, parallel=True)
+def _interpolate(tri, bary, faces, vals, out, normalise):
+    for i in prange(tri.shape[0]):
+        f = tri[i]
+        b0, b1 = bary[i, 0], bary[i, 1]
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        nn = np.float32(0)
+        for ch in range(vals.shape[1]):
+            v2 = vals[c, ch]
+            x = v2 + b0 * (vals[a, ch] - v2) + b1 * (vals[b, ch] - v2)
+            out[i, ch] = x
+            nn += x * x
+        if normalise:
+            inv = np.float32(1) / max(np.sqrt(nn), np.float32(1e-12))
+            for ch in range(vals.shape[1]):
+                out[i, ch] *= inv
+
+
+def interpolate(tri: np.ndarray, bary: np.ndarray, faces: np.ndarray, values: np.ndarray,
+                normalise: bool = False) -> np.ndarray:
+    """Compiled :func:`capture_pipeline.geometry.texel_map.interpolate`: per-vertex ``values (V, C)``
+    at texels on triangles ``tri (N,)`` with barycentrics ``bary (N, 2)`` -> ``(N, C)``
+    float32; with ``normalise`` each row scaled to unit length (normals)."""
+    vals = np.ascontiguousarray(values, np.float32)
+    out = np.empty((tri.shape[0], vals.shape[1]), np.float32)
+    _interpolate(np.ascontiguousarray(tri, np.int32), np.ascontiguousarray(bary, np.float32),
+                 np.ascontiguousarray(faces, np.int64), vals, out, bool(normalise))
+    return out
