@@ -167,7 +167,7 @@ def run(inputs, config: Config) -> Result:
                          "k1": round(c["dist"][0], 6), "centre_mm": [round(float(v), 2) for v in centres[i]]}
                         for i, (cid, c) in enumerate(rig["cameras"].items())],
             caption=f"imported rig ({fmt}: {src})")
-    from calib import report as rep  # noqa: PLC0415  (matplotlib)
+    from capture_pipeline.report import figures as rep
 
     extr = [(np.asarray(c["R"]), np.asarray(c["t"])) for c in rig["cameras"].values()]
     r.figure("rig_3d", rep.rig_3d(cams, extr, [np.asarray(c["K"]) for c in rig["cameras"].values()],
