@@ -9,7 +9,7 @@ SUBJECT  ?=
 SYSDEPS      := libusb-1.0-0
 SYSDEPS_TEST := libusb-1.0-0 espeak-ng chromium chromium-driver
 
-.PHONY: setup sysdeps sysdeps-test demo test test-fast bench subject report clean distclean
+.PHONY: setup sysdeps sysdeps-test demo lint test test-fast bench subject report clean distclean
 
 setup: $(STAMP) sysdeps
 
@@ -30,10 +30,17 @@ sysdeps-test:
 demo: setup
 	$(BIN)/python -m capture_pipeline.demo --out $(WORKSPACE)
 
-test: setup sysdeps-test
+# the house rules first: style and import order (ruff), then who may import whom (import-linter
+# contracts in pyproject.toml: engine/store know no maths or stages, maths know no engine/store,
+# stages share only schemas, only tests/demo/synth import the simulator)
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/lint-imports --no-cache
+
+test: setup sysdeps-test lint
 	$(BIN)/python -m pytest -q
 
-test-fast: setup
+test-fast: setup lint
 	$(BIN)/python -m pytest -q -m "not slow"
 
 bench: setup
