@@ -145,7 +145,7 @@ def run_open3d(d: Path, tex_size: int) -> tuple[np.ndarray, dict]:
 
     from capture_pipeline.imaging.blend import colour_correct
     from capture_pipeline.exchange.images import read_image, to_srgb8
-    from capture_pipeline.geometry.projection import parse_rig
+    from capture_pipeline.schemas.rig import parse_rig
 
     rig = parse_rig(json.loads((d / "rig" / "rig.json").read_text()))
     t0 = time.perf_counter()

@@ -24,11 +24,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import scipy.sparse as sp
 
 from calib.intrinsics import MODELS
+from capture_pipeline.geometry.camera import pinhole_pixels
+from capture_pipeline.geometry.rotation import rodrigues, rotmat, rotmats
 
 N_INTR = 9  # fx, fy, cx, cy, k1, k2, p1, p2, k3
 #: LM damping divisor after a step the quadratic model predicted well (gain ratio > 0.75);
@@ -58,14 +59,6 @@ class BAResult:
     rejected_views: list              # (cam, pose, reason) dropped whole after the first solve
     cov: "Covariance | None" = None   # covariance of every unknown (block form, layout below)
     layout: dict | None = None        # {"free": (9,) bool, "intr": {cam: col}, "extr": {cam: col}, "pose": {pose: col}}
-
-
-def rodrigues(R: np.ndarray) -> np.ndarray:
-    return cv2.Rodrigues(np.asarray(R, np.float64))[0].ravel()
-
-
-def rotmat(r: np.ndarray) -> np.ndarray:
-    return cv2.Rodrigues(np.asarray(r, np.float64).reshape(3, 1))[0]
 
 
 class _Layout:
@@ -145,17 +138,6 @@ class _Obs:
         return a.transpose(0, 2, 1)[self.valid]
 
 
-def _rotations(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation matrices ``(k, 3, 3)`` of rotation vectors ``(k, 3)`` and their
-    derivatives ``dR[k, j] = dR / dr_j`` ``(k, 3, 3, 3)`` (OpenCV's Rodrigues)."""
-    R = np.empty((len(r), 3, 3))
-    dR = np.empty((len(r), 3, 3, 3))
-    for i, v in enumerate(r):
-        Ri, Ji = cv2.Rodrigues(v.reshape(3, 1))
-        R[i], dR[i] = Ri, Ji.reshape(3, 3, 3)
-    return R, dR
-
-
 def _unpack(L: "_Layout", x: np.ndarray):
     """``x`` -> per camera intrinsics ``(C, 9)``, rotation vectors and translations
     ``(C, 3)`` (the root's zero) and per board pose ``(P, 3)`` each."""
@@ -178,8 +160,8 @@ def _evaluate(L: "_Layout", x: np.ndarray, obs: _Obs, want_jac: bool):
     model (pinhole, radial k1 k2 k3, tangential p1 p2), vectorised over all corners with
     every per-corner quantity a contiguous (V, M) array; derivatives analytic."""
     intr, rc, tc, rp, tp = _unpack(L, x)
-    Rc, dRc = _rotations(rc)
-    Rp, dRp = _rotations(rp)
+    Rc, dRc = rotmats(rc)
+    Rp, dRp = rotmats(rp)
     vc, vp = obs.vcam, obs.vpose
     V, M = obs.valid.shape
     Rcv = Rc[vc]
@@ -187,35 +169,25 @@ def _evaluate(L: "_Layout", x: np.ndarray, obs: _Obs, want_jac: bool):
     Xc = np.matmul(Rcv, Y) + tc[vc][:, :, None]                             # camera, mm
     iz = 1.0 / Xc[:, 2]
     a, b = Xc[:, 0] * iz, Xc[:, 1] * iz
-    fx, fy, cx, cy, k1, k2, p1, p2, k3 = (v[:, None] for v in intr[vc].T)
-    aa, bb, ab = a * a, b * b, a * b
-    r2 = aa + bb
-    rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = a * rad + 2 * p1 * ab + p2 * (r2 + 2 * aa)
-    yd = b * rad + p1 * (r2 + 2 * bb) + 2 * p2 * ab
-    res = np.stack([fx * xd + cx, fy * yd + cy], axis=1) - obs.px
+    cam = tuple(v[:, None] for v in intr[vc].T)   # fx, fy, cx, cy, k1, k2, p1, p2, k3: (V, 1) each
+    if not want_jac:
+        u, v = pinhole_pixels(a, b, cam)
+    else:
+        u, v, J_intr, G = pinhole_pixels(a, b, cam, iz)
+    res = np.stack([u, v], axis=1) - obs.px
     res *= obs.valid[:, None, :]
     if not want_jac:
         return res, None
     nf = L.nf
     J = np.empty((V, nf + 12, 2, M))
     # d(u, v) / d(fx, fy, cx, cy, k1, k2, p1, p2, k3), the free ones
-    r4 = r2 * r2
-    cols = {0: (xd, 0), 1: (0, yd), 2: (1, 0), 3: (0, 1), 4: (fx * a * r2, fy * b * r2),
-            5: (fx * a * r4, fy * b * r4), 6: (fx * 2 * ab, fy * (r2 + 2 * bb)),
-            7: (fx * (r2 + 2 * aa), fy * 2 * ab), 8: (fx * a * r4 * r2, fy * b * r4 * r2)}
     for k, j in enumerate(np.where(L.free)[0]):
-        J[:, k, 0], J[:, k, 1] = cols[j]
-    # G = d(u, v) / d Xc through the normalised, distorted coordinates
-    drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)
-    dxa = fx * (rad + 2 * aa * drad + 2 * p1 * b + 6 * p2 * a) * iz
-    dxb = (2 * ab * drad + 2 * p1 * a + 2 * p2 * b) * iz
-    dyb = fy * (rad + 2 * bb * drad + 6 * p1 * b + 2 * p2 * a) * iz
-    G = ((dxa, fx * dxb, -(dxa * a + fx * dxb * b)), (fy * dxb, dyb, -(fy * dxb * a + dyb * b)))
+        J[:, k, 0], J[:, k, 1] = J_intr[j]
+    # G = d(u, v) / d Xc (camera.pinhole_pixels), chained with the two poses' derivatives
     # d Xc / d rc_j = dRc/dr_j Y, d Y / d rp_j = dRp/dr_j X: (V, 9, M), row 3 j + k
     dRY = np.matmul(dRc[vc].reshape(V, 9, 3), Y)
     dRX = np.matmul(dRp[vp].reshape(V, 9, 3), obs.X)
-    GR = [[sum(G[i][k] * Rcv[:, k, l, None] for k in range(3)) for l in range(3)] for i in range(2)]
+    GR = [[sum(G[i][k] * Rcv[:, k, m, None] for k in range(3)) for m in range(3)] for i in range(2)]
     for i in range(2):
         for j in range(3):
             J[:, nf + j, i] = sum(G[i][k] * dRY[:, 3 * j + k] for k in range(3))
@@ -439,7 +411,7 @@ def bundle_adjust(views: list[tuple[int, int, np.ndarray, np.ndarray]], obj_pts:
     ``board0[p] = (R, t)`` world-from-board).  Corners whose residual exceeds
     ``max(outlier_px, outlier_sigmas x robust sigma)`` after a first solve are dropped
     and the problem solved again."""
-    from threadpoolctl import threadpool_limits  # noqa: PLC0415
+    from threadpoolctl import threadpool_limits
 
     # One BLAS thread: the products are small (q x q per view, (m, m) Schur complement),
     # and a busy second core makes threaded BLAS spin (an eigh 80x slower measured).

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from calib.graph import rotation_mean
-from calib.uncertainty import grid_pixels, unproject
+from calib.uncertainty import grid_pixels
+from capture_pipeline.geometry.camera import unproject
+from capture_pipeline.geometry.rotation import rotation_mean
 
 
 def _centre(c: dict) -> np.ndarray:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from capture_pipeline.geometry.rotation import rotation_mean
+
 
 def camera_graph(n_cams: int, seen: dict[int, set]) -> np.ndarray:
     """``seen[c]`` = board pose ids camera ``c`` detected -> ``(n, n)`` shared-pose counts."""
@@ -44,13 +46,6 @@ def spanning_tree(W: np.ndarray, root: int = 0) -> tuple[np.ndarray, list[int]]:
     missing = [int(i) for i in np.where(~in_tree)[0]]
     parent[~in_tree] = -1
     return parent, missing
-
-
-def rotation_mean(Rs: list[np.ndarray]) -> np.ndarray:
-    """Chordal L2 mean of rotations (projection of their sum onto SO(3))."""
-    U, _, Vt = np.linalg.svd(np.sum(Rs, axis=0))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
 
 
 def relative_pose(poses_a: dict, poses_b: dict) -> tuple[np.ndarray, np.ndarray]:

@@ -15,8 +15,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib import graph
-from calib.bundle import BAResult, bundle_adjust, rotmat
+from calib.bundle import BAResult, bundle_adjust
 from calib.intrinsics import IntrinsicsFit, calibrate_intrinsics
+from capture_pipeline.geometry.rotation import rotmat
 
 
 class DisconnectedCameras(ValueError):

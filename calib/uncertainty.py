@@ -27,6 +27,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from capture_pipeline.geometry.camera import unproject
+from capture_pipeline.geometry.rotation import fit_rotation
+
 
 def grid_pixels(size: tuple[int, int], gx: int = 24, gy: int = 18) -> np.ndarray:
     """``(gy*gx, 2)`` pixel centres of a regular grid over a ``(W, H)`` image, row-major."""
@@ -35,14 +38,6 @@ def grid_pixels(size: tuple[int, int], gx: int = 24, gy: int = 18) -> np.ndarray
     v = (np.arange(gy) + 0.5) * H / gy - 0.5
     uu, vv = np.meshgrid(u, v)
     return np.stack([uu.ravel(), vv.ravel()], axis=1)
-
-
-def unproject(px: np.ndarray, K: np.ndarray, dist: np.ndarray, depth_mm: float) -> np.ndarray:
-    """``(N, 2)`` pixels -> ``(N, 3)`` camera-frame points at ``z = depth_mm``."""
-    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-    xn = cv2.undistortPoints(px.reshape(-1, 1, 2).astype(np.float64), K, np.asarray(dist, np.float64),
-                             criteria=crit).reshape(-1, 2)
-    return np.c_[xn, np.ones(len(xn))] * depth_mm
 
 
 def projection_uncertainty(K: np.ndarray, dist: np.ndarray, cov_intr: np.ndarray, size: tuple[int, int],
@@ -141,7 +136,6 @@ def projection_difference_implied(intrA: tuple, intrB: tuple, size: tuple[int, i
     Xb = unproject(px, KB, dB, depth_mm)
     a = Xa / np.linalg.norm(Xa, axis=1, keepdims=True)
     b = Xb / np.linalg.norm(Xb, axis=1, keepdims=True)
-    U, _, Vt = np.linalg.svd(b.T @ a)
-    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt   # b ~ R a
+    R = fit_rotation(a, b)   # b ~ R a
     q, _ = cv2.projectPoints(Xa @ R.T, np.zeros(3), np.zeros(3), KB, np.asarray(dB, np.float64))
     return np.linalg.norm(q.reshape(-1, 2) - px, axis=1).reshape(gy, gx)

@@ -58,6 +58,8 @@ def validate_rig(rig: dict, where: str) -> dict:
         raise InputError(f"{where}: units must be 'mm', found {rig.get('units')!r}")
     shapes = {"image_size": (2,), "K": (3, 3), "dist": (5,), "R": (3, 3), "t": (3,), "colour_matrix": (3, 4)}
     for cid, cam in rig["cameras"].items():
+        if not isinstance(cam, dict):
+            raise InputError(f"{where}: camera {cid}: expected an object, found {type(cam).__name__}")
         for key, shape in shapes.items():
             if key not in cam:
                 raise InputError(f"{where}: camera {cid}: missing '{key}'")

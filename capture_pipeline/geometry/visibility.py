@@ -20,8 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from capture_pipeline.geometry.camera import scale_intrinsics
-from capture_pipeline.geometry.projection import RigCamera, project
+from capture_pipeline.geometry.camera import project32, scale_intrinsics
 from capture_pipeline.geometry.raster import depth_buffer
 
 
@@ -32,9 +31,11 @@ class CameraMaps:
     edge_dist: np.ndarray   # (h, w) float32, full-resolution pixels to the nearest edge
 
 
-def camera_maps(vertices: np.ndarray, faces: np.ndarray, cam: RigCamera, scale: float = 0.25,
+def camera_maps(vertices: np.ndarray, faces: np.ndarray, cam, scale: float = 0.25,
                 discontinuity_rel: float = 0.02) -> CameraMaps:
-    """Depth buffer and edge-distance map of a mesh ``vertices (V, 3)`` mm, ``faces (F, 3)``.
+    """Depth buffer and edge-distance map of a mesh ``vertices (V, 3)`` mm, ``faces (F, 3)``
+    seen by ``cam`` (a :class:`capture_pipeline.schemas.rig.RigCamera`: ``K``, ``dist``,
+    ``R``, ``t``, ``size``).
 
     A depth discontinuity is a jump between 4-neighbour pixels larger than
     ``discontinuity_rel`` x depth.
@@ -42,9 +43,7 @@ def camera_maps(vertices: np.ndarray, faces: np.ndarray, cam: RigCamera, scale: 
     W, H = cam.size
     w, h = max(1, int(round(W * scale))), max(1, int(round(H * scale)))
     s = w / W
-    Ks = scale_intrinsics(cam.K, s)
-    small = RigCamera(cam.id, Ks, cam.dist, cam.R, cam.t, (w, h), cam.colour)
-    xy, z = project(vertices, small)
+    xy, z = project32(vertices, scale_intrinsics(cam.K, s), cam.dist, cam.R, cam.t, (w, h))
     depth = depth_buffer(xy, z, faces, w, h)
     fg = np.isfinite(depth)
     d = np.where(fg, depth, 0).astype(np.float32)

@@ -2,7 +2,7 @@
 
 For one camera and the geometry grid's texels ``P (N, 3)`` float32 mm (world) with unit
 normals ``Nrm (N, 3)``, :func:`view_pass` evaluates in one loop what
-:func:`capture_pipeline.geometry.projection.project`, :func:`capture_pipeline.geometry.visibility.point_visibility`
+:func:`capture_pipeline.geometry.camera.project32`, :func:`capture_pipeline.geometry.visibility.point_visibility`
 and :func:`capture_pipeline.imaging.blend.view_weight` compute with numpy (same formulas, float32,
 the tests hold them equal): the cosine to the camera, the distorted pixel (NaN beyond
 twice the image's half diagonal), the depth test against the camera's z-buffer at the
@@ -17,6 +17,8 @@ Every texel is written by one iteration: results do not depend on the thread cou
 from __future__ import annotations
 
 import numpy as np
+
+from capture_pipeline.geometry.camera import distort_xy_jit
 from capture_pipeline.jit import njit, prange
 
 
@@ -72,10 +74,7 @@ def _view_pass(P, Nrm, texel, C, Rm, t, K, dist, r2_max, depth, edge, scale, eps
             px_out[i, 0] = np.float32(-1e6)
             px_out[i, 1] = np.float32(-1e6)
             continue
-        radial = one + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xy2 = np.float32(2) * x * y
-        xd = x * radial + p1 * xy2 + p2 * (r2 + np.float32(2) * x * x)
-        yd = y * radial + p1 * (r2 + np.float32(2) * y * y) + p2 * xy2
+        xd, yd, _, _ = distort_xy_jit(x, y, k1, k2, p1, p2, k3, one)
         u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
         v = K[1, 1] * yd + K[1, 2]
         px_out[i, 0] = u
@@ -103,7 +102,7 @@ def view_pass(P: np.ndarray, Nrm: np.ndarray, texel: np.ndarray, cam, maps, *, e
     """For texels ``P (N, 3)``, ``Nrm (N, 3)`` at flat grid positions ``texel (N,)``, write
     ``w_out[texel]`` (``(M,)`` weight, 0 = unseen), ``px_out[texel]`` (``(M, 2)``
     full-resolution pixel, -1e6 where the point does not project) and add to
-    ``trust[texel]`` for one camera ``cam`` (:class:`capture_pipeline.geometry.projection.RigCamera`)
+    ``trust[texel]`` for one camera ``cam`` (:class:`capture_pipeline.schemas.rig.RigCamera`)
     with its :class:`capture_pipeline.geometry.visibility.CameraMaps` ``maps``.  Texels that face
     away (cos <= cos_limit) are left untouched."""
     N = P.shape[0]

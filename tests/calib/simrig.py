@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from capture_pipeline.geometry.camera import look_at, project
-from calib.bundle import rotmat
+from capture_pipeline.geometry.camera import project
+from capture_pipeline.geometry.rotation import look_at, rotmat
 
 
 def make_rig(n_cams=8, size=(1024, 750), arc_deg=150.0, radius=1200.0, seed=0):
@@ -23,7 +23,7 @@ def make_rig(n_cams=8, size=(1024, 750), arc_deg=150.0, radius=1200.0, seed=0):
         a = np.deg2rad(-arc_deg / 2 + arc_deg * c / max(n_cams - 1, 1))
         y = rng.uniform(-150, 150)
         centre = np.array([radius * np.sin(a), y, -radius * np.cos(a)])
-        R, t = look_at(centre, rng.normal(0, 20, 3), up=(0, -1, 0))
+        R, t = look_at(centre, rng.normal(0, 20, 3))
         f = W * rng.uniform(1.9, 2.1)
         K = np.array([[f * rng.uniform(0.998, 1.002), 0, W / 2 + rng.normal(0, 5)],
                       [0, f, H / 2 + rng.normal(0, 5)], [0, 0, 1]])

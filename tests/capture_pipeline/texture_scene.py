@@ -17,11 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capture_pipeline.imaging.blend import sample
 from capture_pipeline.geometry.camera import pixel_rays, scale_intrinsics
-from capture_pipeline.geometry.projection import RigCamera
 from capture_pipeline.geometry.texel_map import build_texel_map, interpolate
 from capture_pipeline.geometry.uv import uv_to_pixel
+from capture_pipeline.imaging.sampling import sample
+from capture_pipeline.schemas.rig import RigCamera
 
 
 @dataclass

@@ -11,14 +11,13 @@ import shutil
 import numpy as np
 import pytest
 
+from capture_pipeline.engine.testing import run_stage
 from capture_pipeline.errors import ConfigError, InputError
 from capture_pipeline.exchange import rig as rigio
-from capture_pipeline.geometry.projection import parse_rig
+from capture_pipeline.schemas.rig import parse_rig
 from capture_pipeline.store import Store
-from capture_pipeline.engine.testing import run_stage
-from tests.conftest import store_snapshot
-
 from stages.import_rig import correction_from_response
+from tests.conftest import store_snapshot
 
 #: A small synthetic capture: only its gt/ rig is read (6 cameras, 1/16 scale).
 SYNTH = dict(frames=1, scale=0.0625, cameras=6, seed=2, texture_size=64)

@@ -6,16 +6,17 @@ import json
 import numpy as np
 import pytest
 
-from capture_pipeline.geometry.camera import look_at, project
 from capture_pipeline.errors import InputError
 from capture_pipeline.exchange import rig as rx
+from capture_pipeline.geometry.camera import project
+from capture_pipeline.geometry.rotation import look_at
 
 
 def _rig(k3=0.01):
     rng = np.random.default_rng(3)
     cams = {}
     for i in range(3):
-        R, t = look_at(rng.normal(0, 300, 3) + [0, 0, -1500], [0, 0, 0], up=(0, -1, 0))
+        R, t = look_at(rng.normal(0, 300, 3) + [0, 0, -1500], [0, 0, 0])
         K = [[2000.0 + i, 0, 511.3 + i], [0, 1998.5, 374.8], [0, 0, 1]]
         M = np.c_[np.eye(3) * 1.1 + 0.01 * i, [0.001, 0.0, -0.002]]
         cams[f"cam{i:02d}"] = rx.camera_entry((1024, 750), K, [-0.1, 0.05, 1e-4, -2e-4, k3 if i else 0.0],
@@ -117,3 +118,47 @@ def test_metashape_roundtrip_and_projection():
 def test_metashape_rejects_garbage():
     with pytest.raises(InputError, match="cameras.xml: not valid XML"):
         rx.read_metashape_xml(b"<document><chunk>")
+
+
+def _from_pycolmap(rec) -> dict:
+    """A pycolmap Reconstruction's cameras as rig entries (OpenCV pixel centres: -0.5)."""
+    out = {}
+    for img in rec.images.values():
+        cam = rec.cameras[img.camera_id]
+        p = np.asarray(cam.params, np.float64)
+        assert cam.model.name in ("OPENCV", "FULL_OPENCV")
+        K = [[cam.focal_length_x, 0, cam.principal_point_x - 0.5],
+             [0, cam.focal_length_y, cam.principal_point_y - 0.5], [0, 0, 1]]
+        dist = list(p[4:8]) + [p[8] if cam.model.name == "FULL_OPENCV" else 0.0]
+        T = img.cam_from_world() if callable(img.cam_from_world) else img.cam_from_world
+        R = T.rotation.matrix()
+        out[img.name[:-4]] = rx.camera_entry((cam.width, cam.height), K, dist, R, T.translation)
+    return {"units": "mm", "cameras": out}
+
+
+def test_colmap_text_equals_pycolmap_both_ways(tmp_path):
+    """Our COLMAP writer -> pycolmap.Reconstruction(dir): the same K, dist, R, t; and
+    pycolmap's write_text -> our reader: the same again (both to 1e-12)."""
+    pycolmap = pytest.importorskip("pycolmap")
+    rig = _rig()
+    ours = tmp_path / "ours"
+    ours.mkdir()
+    for name, data in rx.write_colmap_text(rig).items():
+        (ours / name).write_bytes(data)
+    _close(rig, _from_pycolmap(pycolmap.Reconstruction(str(ours))), 1e-12)
+
+    rec = pycolmap.Reconstruction()
+    for i, (cid, c) in enumerate(rig["cameras"].items(), start=1):
+        K, d = np.asarray(c["K"]), c["dist"]
+        params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, *d[:4], d[4], 0.0, 0.0, 0.0]
+        W, H = c["image_size"]
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(model="FULL_OPENCV", width=W, height=H, params=params,
+                                                        camera_id=i))
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{cid}.png", camera_id=i, image_id=i),
+                                         pycolmap.Rigid3d(np.c_[c["R"], c["t"]]))
+    theirs = tmp_path / "theirs"
+    theirs.mkdir()
+    rec.write_text(str(theirs))
+    back = rx.read_colmap_text((theirs / "cameras.txt").read_bytes(), (theirs / "images.txt").read_bytes())
+    assert list(back["cameras"]) == list(rig["cameras"])
+    _close(rig, back, 1e-12)

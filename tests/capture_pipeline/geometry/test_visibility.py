@@ -6,15 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capture_pipeline.geometry import camera
-from capture_pipeline.geometry.projection import RigCamera, project
+from capture_pipeline.geometry.rotation import look_at
 from capture_pipeline.geometry.visibility import camera_maps, point_visibility
+from capture_pipeline.schemas.rig import RigCamera
 
 
 def _scene():
     """Camera at z = -1000 looking at +z; a 200 mm square at z = 0 and a 60 mm square at
     z = -100 in front of its centre."""
-    R, t = camera.look_at(np.array([0.0, 0.0, -1000.0]), np.zeros(3))
+    R, t = look_at(np.array([0.0, 0.0, -1000.0]), np.zeros(3), up=(0, -1, 0))  # world -Y up
     cam = RigCamera("c0", np.array([[800.0, 0, 199.5], [0, 800.0, 149.5], [0, 0, 1]]), np.zeros(5),
                     R, t, (400, 300), np.hstack([np.eye(3), np.zeros((3, 1))]))
     def square(h, z):
@@ -35,7 +35,7 @@ def test_depth_test_hides_the_back_square(scale):
     g = np.linspace(-90, 90, 61)
     P = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
     P = np.concatenate([P, np.zeros((len(P), 1))], 1)
-    px, z = project(P, cam)
+    px, z = cam.project(P)
     vis, ed = point_visibility(maps, px, z, eps_rel=0.005)
     behind = (np.abs(P[:, 0]) < 30) & (np.abs(P[:, 1]) < 30)
     margin = (np.abs(np.abs(P[:, 0]) - 30) < 5) | (np.abs(np.abs(P[:, 1]) - 30) < 5)  # z-buffer pixels at the edge
@@ -44,7 +44,7 @@ def test_depth_test_hides_the_back_square(scale):
     # the front square's points are visible
     Pf = P.copy() * 0.3
     Pf[:, 2] = -100
-    assert point_visibility(maps, *project(Pf, cam))[0].all()
+    assert point_visibility(maps, *cam.project(Pf))[0].all()
 
 
 def test_edge_distance_near_silhouette_and_discontinuity():
@@ -56,7 +56,7 @@ def test_edge_distance_near_silhouette_and_discontinuity():
     # on the line y = 0 at z = 0 (0.8 px/mm): the front square's outline falls at
     # x = 30 * 1000 / 900 = 33.3 mm, the silhouette at 100 mm
     x = np.array([[60.0, 0, 0], [99.0, 0, 0], [35.0, 0, 0]])
-    px, z = project(x, cam)
+    px, z = cam.project(x)
     vis, ed = point_visibility(maps, px, z)
     assert vis.all()
     # 60 mm: 26.7 mm from the jump (21.3 px), 40 mm from the silhouette

@@ -1,5 +1,5 @@
 """The compiled per-view pass (stages.texture.kernels) against the numpy functions
-it fuses (projection.project, visibility.point_visibility, blend.view_weight), top_views
+it fuses (camera.project32, visibility.point_visibility, blend.view_weight), top_views
 against blend.top_k, and interpolate against texel_map.interpolate, on the two-square
 scene of test_visibility (a depth test with a closed-form answer) seen by a distorted
 camera."""
@@ -9,15 +9,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capture_pipeline.geometry import camera
+from capture_pipeline.geometry.rotation import look_at
 from capture_pipeline.imaging.blend import smoothstep, top_k, view_weight
-from capture_pipeline.geometry.projection import RigCamera, project
+from capture_pipeline.schemas.rig import RigCamera
 from stages.texture.kernels import interpolate, top_views, view_pass
 from capture_pipeline.geometry.visibility import camera_maps, point_visibility
 
 
 def _scene(dist=(-0.12, 0.05, 0.001, -0.0008, 0.01)):
-    R, t = camera.look_at(np.array([150.0, -80.0, -1000.0]), np.zeros(3))
+    R, t = look_at(np.array([150.0, -80.0, -1000.0]), np.zeros(3), up=(0, -1, 0))  # world -Y up
     cam = RigCamera("c0", np.array([[800.0, 0, 199.5], [0, 810.0, 149.5], [0, 0, 1]]),
                     np.array(dist, float), R, t, (400, 300), np.hstack([np.eye(3), np.zeros((3, 1))]))
 
@@ -58,7 +58,7 @@ def test_view_pass_equals_the_numpy_functions(scale):
     d = C[None] - P
     cos = np.sum(N * d, axis=1) / np.linalg.norm(d, axis=1)
     face = cos > KW["cos_limit"]
-    ref_px, z = project(P, cam)
+    ref_px, z = cam.project(P)
     vis, ed = point_visibility(maps, ref_px, z, KW["eps_rel"])
     ref_w = view_weight(cos, z, cam.focal, ed, vis, cos_power=2.0, footprint_power=1.0,
                         ref_scale=0.8, fade_px=24.0, cos_limit=KW["cos_limit"])
