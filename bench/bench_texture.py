@@ -278,7 +278,8 @@ def bench_scale(store_dir: Path) -> dict:
     from capture_pipeline.exchange.mesh import read_obj
     from capture_pipeline.store import Store
     from capture_pipeline.engine.testing import run_stage
-    from stages.texture import Config, texel_maps
+    from stages.texture import Config
+    from stages.texture.frame import texel_maps
 
     t0 = time.perf_counter()
     d = make_inputs(24, 1.0, 2048)

@@ -93,13 +93,15 @@ def test_texture_frame_on_an_independent_render():
     texels seen by two or more views (away from eyeballs), and marks unseen texels with
     coverage 0: projection, visibility, colour correction and blending checked against
     a render that shares none of their code."""
-    from stages.texture import Config, texture_frame
+    from stages.texture import Config
+    from stages.texture.frame import FrameMesh, frame_views, texture_frame
     from tests.capture_pipeline.texture_scene import make_scene, render
 
     sc = make_scene(n_cams=6, image_scale=0.125, tex_size=512)
     imgs = {c.id: render(sc, c) for c in sc.cams}
     cfg = Config(resolution=512, geometry_resolution=512, depth_scale=1.0)
-    ft = texture_frame(sc.vertices, sc.faces, sc.uvs, sc.face_uvs, sc.cams, imgs.get, cfg)
+    mesh = FrameMesh(sc.vertices, sc.faces, sc.uvs, sc.face_uvs)
+    ft = texture_frame(mesh, frame_views(sc.vertices, sc.cams, imgs.get, cfg), cfg)
     assert ft.planes.dtype == np.float16 and ft.planes.shape == (4, 512, 512)
     rgb = np.moveaxis(ft.planes[:3], 0, 2)
     vc = ft.geo.scatter(ft.view_count, fill=0)
@@ -114,19 +116,22 @@ def test_texture_frame_on_an_independent_render():
 @pytest.mark.slow
 def test_frame_level_inside_the_mesh_box_gives_the_whole_frame_bytes(monkeypatch):
     """The frames' Gaussian level is computed only inside the box the mesh projects to
-    (stages.texture._roi, plus a margin): the texture is byte for byte the one computed
+    (stages.texture.frame._roi, plus a margin): the texture is byte for byte the one computed
     from the whole frames (8-bit sRGB frames, as a capture stores them), and the boxes
     are smaller than the frames."""
-    import stages.texture as tex
+    import stages.texture.frame as tex
     from capture_pipeline.exchange.images import to_srgb8
     from capture_pipeline.schemas.capture import decode_table
+    from stages.texture import Config
     from tests.capture_pipeline.texture_scene import make_scene, render
 
     sc = make_scene(n_cams=4, image_scale=0.125, tex_size=512)
     imgs = {c.id: to_srgb8(render(sc, c)) for c in sc.cams}
-    cfg = tex.Config(resolution=512, geometry_resolution=256)
-    run = lambda: tex.texture_frame(sc.vertices, sc.faces, sc.uvs, sc.face_uvs, sc.cams, imgs.get,
-                                    cfg, decode_table=lambda dt: decode_table(dt, "srgb"))
+    cfg = Config(resolution=512, geometry_resolution=256)
+    mesh = tex.FrameMesh(sc.vertices, sc.faces, sc.uvs, sc.face_uvs)
+    table = lambda dt: decode_table(dt, "srgb")
+    run = lambda: tex.texture_frame(mesh, tex.frame_views(sc.vertices, sc.cams, imgs.get, cfg,
+                                                          decode_table=table), cfg)
     boxes = [tex._roi(sc.vertices, c, cfg.band_level) for c in sc.cams]
     assert all((x1 - x0) * (y1 - y0) < 0.9 * c.size[0] * c.size[1]
                for (x0, y0, x1, y1), c in zip(boxes, sc.cams))
@@ -144,15 +149,16 @@ def test_texture_frame_channel_order_and_in_place_reads_give_the_same_bytes():
     last bit: 2^-10 relative), and
     frames decoded in place into the frame stack (``read_into``) give the texture of
     frames read as new arrays byte for byte."""
-    import stages.texture as tex
+    import stages.texture.frame as tex
     from capture_pipeline.exchange.images import to_srgb8
     from capture_pipeline.schemas.capture import decode_table
+    from stages.texture import Config
     from tests.capture_pipeline.texture_scene import make_scene, render
 
     sc = make_scene(n_cams=3, image_scale=0.0625, tex_size=256)
     rgb = {c.id: to_srgb8(render(sc, c)) for c in sc.cams}
     bgr = {k: np.ascontiguousarray(v[:, :, ::-1]) for k, v in rgb.items()}
-    cfg = tex.Config(resolution=512)
+    cfg = Config(resolution=512)
     table = lambda dt: decode_table(dt, "srgb")
     into = []
 
@@ -163,8 +169,9 @@ def test_texture_frame_channel_order_and_in_place_reads_give_the_same_bytes():
         out[...] = bgr[cid]
         return out
 
-    run = lambda read, **kw: tex.texture_frame(sc.vertices, sc.faces, sc.uvs, sc.face_uvs, sc.cams,
-                                               read, cfg, decode_table=table, **kw).planes
+    mesh = tex.FrameMesh(sc.vertices, sc.faces, sc.uvs, sc.face_uvs)
+    run = lambda read, **kw: tex.texture_frame(
+        mesh, tex.frame_views(sc.vertices, sc.cams, read, cfg, decode_table=table, **kw), cfg).planes
     a = run(rgb.get)
     b = run(bgr.get, bgr=True)
     assert (a[3] > 0).mean() > 0.2

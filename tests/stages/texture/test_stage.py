@@ -28,7 +28,7 @@ import pytest
 
 from capture_pipeline.errors import ConfigError, InputError
 from capture_pipeline.exchange.images import decode_image, read_exr
-from capture_pipeline.imaging.seams import masked_psnr, masked_ssim
+from capture_pipeline.imaging.metrics import masked_psnr, masked_ssim
 from capture_pipeline.store import Store
 from capture_pipeline.engine.testing import run_stage
 from capture_pipeline.thresholds import (TEXTURE_FLICKER_RATIO_MAX, TEXTURE_MIN_PSNR_DB,
@@ -205,7 +205,7 @@ def test_rig_capture_resolution_mismatch(gt_run, tmp_path):
 def test_mesh_sequence_in_another_topology(gt_run, tmp_path):
     """A mesh sequence whose vertices do not fit its faces (fewer vertices than the
     template topology): InputError naming the frames and the expected shape."""
-    from stages.texture import MeshSequence
+    from stages.texture.run import MeshSequence
 
     _, _, view = gt_run
     ms_view = run_stage("import_meshes", {"meshes": gt_run[0] / "gt" / "meshes"}, gt_run[1])
@@ -309,13 +309,14 @@ def test_island_mask_from_the_layout_equals_the_area_average():
     dense mask) equal the area average of the scattered texel list, with and without
     the gutter, for sizes that divide the resolution (other sizes take the average)."""
     from capture_pipeline.geometry.texel_map import build_texel_map
-    from stages.texture import _Layout, island_mask
+    from stages.texture.frame import Layout
+    from stages.texture.qa import island_mask
 
     uvs = np.array([[0.05, 0.05], [0.45, 0.05], [0.05, 0.45],
                     [0.6, 0.2], [0.9, 0.2], [0.9, 0.8], [0.6, 0.8]], np.float32)
     fu = np.array([[0, 1, 2], [3, 4, 5], [3, 5, 6]])
     tm = build_texel_map(uvs, fu, 256, gutter=4)
-    lay = _Layout(tm, tm)
+    lay = Layout(tm, tm)
     for size in (256, 64, 32, 100):
         for inside_only in (False, True):
             a = island_mask(tm, size, inside_only)
@@ -328,7 +329,8 @@ def test_geometry_grid_rule():
     """geometry_resolution 0 (the default) is half the texture up to 1024 (the texture
     itself without a band split, whose colours all come from the grid); an explicit
     grid is capped at the texture; other values are a config error."""
-    from stages.texture import Config, geometry_grid
+    from stages.texture import Config
+    from stages.texture.frame import geometry_grid
 
     assert [geometry_grid(Config(resolution=r)) for r in (512, 1024, 2048, 8192)] == [256, 512, 1024, 1024]
     assert geometry_grid(Config(resolution=512, band_level=0)) == 512
@@ -341,9 +343,9 @@ def test_geometry_grid_rule():
 def test_preview_marks_unseen_texels_and_background():
     """preview_png: seen island texels are the sRGB of their colour (to_srgb8's codes, at
     most one off), unobserved island texels (alpha 0) magenta, background black."""
-    from capture_pipeline.exchange.images import to_srgb8
+    from capture_pipeline.imaging.colour import to_srgb8
     from capture_pipeline.exchange.png import decode_png
-    from stages.texture import preview_png
+    from stages.texture.encode import preview_png
 
     rng = np.random.default_rng(4)
     small = rng.random((16, 16, 4), dtype=np.float32)
@@ -363,9 +365,9 @@ def test_preview_marks_unseen_texels_and_background():
 def test_full_size_preview_from_half_planes():
     """preview_png_full (half planes at their own size, one table lookup per value) gives
     to_srgb8's codes exactly, with the same unseen and background marks."""
-    from capture_pipeline.exchange.images import to_srgb8
+    from capture_pipeline.imaging.colour import to_srgb8
     from capture_pipeline.exchange.png import decode_png
-    from stages.texture import preview_png_full
+    from stages.texture.encode import preview_png_full
 
     rng = np.random.default_rng(7)
     planes = rng.random((4, 16, 16), dtype=np.float32).astype(np.float16)
@@ -384,21 +386,21 @@ def test_full_size_preview_from_half_planes():
 def test_flicker_means_from_the_preview_equal_direct_block_means():
     """The flicker sums' (S, S) RGB means taken as 2 x 2 means of the (2S, 2S) preview's
     block means equal the planes' own S-block means to float32 rounding."""
-    from stages.texture import _stats_rgb, downsample
+    from stages.texture.encode import downsample, stats_rgb
 
     rng = np.random.default_rng(8)
     planes = rng.random((4, 64, 64), dtype=np.float32).astype(np.float16)
-    direct = _stats_rgb(planes, None, 8)
-    via = _stats_rgb(planes, downsample(planes, 16), 8)
+    direct = stats_rgb(planes, None, 8)
+    via = stats_rgb(planes, downsample(planes, 16), 8)
     assert direct.shape == via.shape == (8, 8, 3)
     np.testing.assert_allclose(via, direct, rtol=1e-6)
 
 
 def test_coverage_threshold_on_half_bits_equals_the_float_compare():
-    """_above (a uint16 compare of half-float coverage) equals ``alpha > x`` on every
+    """above (a uint16 compare of half-float coverage) equals ``alpha > x`` on every
     finite non-negative half, for thresholds that are and are not halves themselves."""
-    from stages.texture import _above
+    from stages.texture.qa import above
 
     alpha = np.arange(0x7C00, dtype=np.uint16).view(np.float16)
     for x in (0.999, 0.5, 0.99951171875, 1e-3):
-        assert np.array_equal(_above(alpha, x), alpha > x), x
+        assert np.array_equal(above(alpha, x), alpha > x), x
