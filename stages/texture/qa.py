@@ -16,7 +16,7 @@ from capture_pipeline.geometry.texel_map import TexelMap
 from stages.texture.frame import Layout
 
 if TYPE_CHECKING:
-    from stages.texture.run import MeshSequence
+    from capture_pipeline.schemas.mesh_sequence import MeshSequence
 
 
 def island_mask(tm: TexelMap, size: int, inside_only: bool = False,

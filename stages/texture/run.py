@@ -13,52 +13,14 @@ from capture_pipeline.engine import progress
 from capture_pipeline.engine.stage import Result
 from capture_pipeline.errors import ConfigError, InputError
 from capture_pipeline.geometry.texel_map import stored_digest
+from capture_pipeline.schemas.mesh_sequence import MeshSequence
 from capture_pipeline.schemas.rig import RigCamera, parse_rig
-from capture_pipeline.thresholds import CHUNK_FRAMES
 from stages.texture.encode import downsample, encode_exr, grid_stats, preview_png, preview_png_full, stats_rgb
 from stages.texture.frame import FrameMesh, FrameViews, frame_views, layout_for, texel_maps, texture_frame
 from stages.texture.qa import gather, island_mask, qa_frame, report
 
 if TYPE_CHECKING:
     from stages.texture import Config
-
-
-class MeshSequence:
-    """Read access to a ``mesh_sequence`` artifact (faces, packed UVs, chunked vertices)."""
-
-    def __init__(self, view):
-        self.view = view
-        a = view.attrs
-        self.n_frames = int(a["n_frames"])
-        self.chunk_frames = int(a.get("chunk_frames", CHUNK_FRAMES))
-        self.faces = view.array("faces.npy").astype(np.int64)
-        self.uvs = view.array("uvs.npy").astype(np.float32)
-        self.face_uvs = view.array("face_uvs.npy").astype(np.int64)
-        self.n_vertices = int(a.get("n_vertices", int(self.faces.max()) + 1))
-        self._cache: tuple[int, np.ndarray] | None = None
-        if self.faces.ndim != 2 or self.faces.shape[1] != 3 or self.face_uvs.shape != self.faces.shape:
-            raise InputError(f"meshes: faces {self.faces.shape} and face_uvs {self.face_uvs.shape} "
-                             "must both be (F, 3) triangles")
-        if self.uvs.ndim != 2 or self.uvs.shape[1] != 2 or self.face_uvs.max() >= len(self.uvs):
-            raise InputError(f"meshes: uvs {self.uvs.shape} must be (T, 2) with T > every face_uvs index")
-        if self.uvs.min() < -1e-6 or self.uvs.max() > 1 + 1e-6:
-            raise InputError("meshes: uvs must be packed into [0, 1]^2 (see capture_pipeline.geometry.uv.pack_udim)")
-        if self.faces.max() >= self.n_vertices:
-            raise InputError(f"meshes: faces index vertex {int(self.faces.max())} but the sequence "
-                             f"has {self.n_vertices} vertices per frame")
-
-    def vertices(self, frame: int) -> np.ndarray:
-        if not 0 <= frame < self.n_frames:
-            raise InputError(f"meshes: frame {frame} outside 0..{self.n_frames - 1}")
-        start = frame // self.chunk_frames * self.chunk_frames
-        if self._cache is None or self._cache[0] != start:
-            v = self.view.array(f"vertices/{start:06d}.npy")
-            if v.ndim != 3 or v.shape[1:] != (self.n_vertices, 3):
-                raise InputError(f"meshes: frames {start}..{start + len(v) - 1} have vertices of shape "
-                                 f"{v.shape[1:]}, expected ({self.n_vertices}, 3): every frame must "
-                                 "be in the topology of the sequence's faces")
-            self._cache = (start, v)
-        return self._cache[1][frame - start]
 
 
 def cameras(inputs, cfg: Config, reader) -> list[RigCamera]:

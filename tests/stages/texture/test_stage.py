@@ -205,7 +205,7 @@ def test_rig_capture_resolution_mismatch(gt_run, tmp_path):
 def test_mesh_sequence_in_another_topology(gt_run, tmp_path):
     """A mesh sequence whose vertices do not fit its faces (fewer vertices than the
     template topology): InputError naming the frames and the expected shape."""
-    from stages.texture.run import MeshSequence
+    from capture_pipeline.schemas.mesh_sequence import MeshSequence
 
     _, _, view = gt_run
     ms_view = run_stage("import_meshes", {"meshes": gt_run[0] / "gt" / "meshes"}, gt_run[1])
