@@ -291,7 +291,9 @@ def bench_scale(store_dir: Path) -> dict:
         run_stage(name, raws, st)
     m = read_obj((d / "meshes" / "000000.obj").read_bytes(), "000000.obj")
     t0 = time.perf_counter()
-    texel_maps(m.uvs, m.face_uvs, Config(resolution=8192), store=st)  # build or read
+    from capture_pipeline.engine.memo import StoreMemo
+
+    texel_maps(m.uvs, m.face_uvs, Config(resolution=8192), memo=StoreMemo(st))  # build or read
     build = time.perf_counter() - t0
     # three fresh processes (each reads the map back): this 2-core VM's speed drifts by
     # 15-20 % within minutes, so the median run is reported, with all three walls

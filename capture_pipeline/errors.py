@@ -26,13 +26,9 @@ class InputError(PipelineError):
 
 
 class StoreError(PipelineError):
-    """The artifact store is missing, corrupt or locked."""
+    """The artifact store is missing or corrupt, or an id or ref names nothing in it."""
 
     exit_code = 3
-
-
-class LockedError(StoreError):
-    """Another run holds a lock this run needs and would not wait."""
 
 
 class StageError(PipelineError):

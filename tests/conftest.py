@@ -20,20 +20,15 @@ os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPAT
 @pytest.fixture
 def toy(monkeypatch):
     """Registry with the toy stages only (built-in stages not loaded)."""
-    from capture_pipeline.engine import registry
-
-    saved, saved_loaded = dict(registry._STAGES), registry._loaded
-    registry._STAGES.clear()
-    registry._loaded = True
     import importlib
 
-    import tests.toy_stages as ts
+    from capture_pipeline.engine import registry
 
-    importlib.reload(ts)
-    yield ts
-    registry._STAGES.clear()
-    registry._STAGES.update(saved)
-    registry._loaded = saved_loaded
+    with registry.isolated():
+        import tests.toy_stages as ts
+
+        importlib.reload(ts)
+        yield ts
 
 
 def toy_workspace(tmp: Path, n_frames: int = 120, chunk: int = 30, extra: str = "") -> Path:

@@ -1,5 +1,8 @@
 """Turning stage Results into stored artifacts, and raw folders into raw artifacts.
 
+Member blobs are written here; the manifest itself is built and written by the store
+(:meth:`capture_pipeline.store.Store.put_artifact`).
+
 A raw artifact (schema ``raw/folder``) lists a raw input folder's files by relative
 POSIX path with their digests and sizes; the bytes stay where they are (``external``)
 and the artifact id depends on content only, so a capture moved to another disk keeps
@@ -13,9 +16,9 @@ import os
 from pathlib import Path
 from typing import Any
 
-from capture_pipeline.errors import InputError
 from capture_pipeline.engine.stage import Metric, Result
-from capture_pipeline.store import Store, build_manifest
+from capture_pipeline.errors import InputError
+from capture_pipeline.store import Store
 from capture_pipeline.store.hashing import canonical_json
 
 
@@ -33,9 +36,8 @@ def metric_dict(m: Metric) -> dict:
 def write_result(store: Store, result: Result, provenance: dict) -> str:
     """Store every member blob, then the manifest; return the artifact id."""
     members, qa = store_members(store, result)
-    manifest = build_manifest(schema=result.schema, schema_version=result.schema_version,
+    return store.put_artifact(schema=result.schema, schema_version=result.schema_version,
                               attrs=result.attrs, members=members, provenance=provenance, qa=qa)
-    return store.put_manifest(manifest)
 
 
 def store_members(store: Store, result: Result) -> tuple[dict, dict]:
@@ -89,9 +91,8 @@ def merge_results(store: Store, chunk_ids: list[str], final: Result | None, prov
         if name in members:
             raise ValueError(f"finalize member '{name}' clashes with a chunk member")
         members[name] = e
-    manifest = build_manifest(schema=final.schema, schema_version=final.schema_version,
+    return store.put_artifact(schema=final.schema, schema_version=final.schema_version,
                               attrs=final.attrs, members=members, provenance=provenance, qa=qa)
-    return store.put_manifest(manifest)
 
 
 def hash_raw(store: Store, path: str | os.PathLike, what: str) -> tuple[str, str]:
@@ -115,10 +116,9 @@ def hash_raw(store: Store, path: str | os.PathLike, what: str) -> tuple[str, str
                 members[rel] = {"digest": d, "size": size, "kind": "file", "external": True}
         if not members:
             raise InputError(f"{what}: folder '{p}' is empty")
-    manifest = build_manifest(schema="raw/folder", schema_version=1,
-                              attrs={"single_file": p.is_file()}, members=members,
-                              provenance={"stage": "raw", "kind": what})
-    return store.put_manifest(manifest), str(p.absolute())
+    aid = store.put_artifact(schema="raw/folder", schema_version=1, attrs={"single_file": p.is_file()},
+                             members=members, provenance={"stage": "raw", "kind": what})
+    return aid, str(p.absolute())
 
 
 class RawView:
@@ -151,8 +151,3 @@ class RawView:
 
     def size(self, rel: str) -> int:
         return int(self._e(rel)["size"])
-
-    def path(self, rel: str) -> str | None:
-        """Local path of the file when there is one.  For decoders that need a file
-        (video containers); stages must not rely on it for anything else."""
-        return self.store.blob_path(self._e(rel)["digest"])

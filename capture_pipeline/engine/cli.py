@@ -23,6 +23,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 
 StoreOpt = typer.Option(None, "--store", help="store folder or s3:// URL (default: workspace's, or "
                         "$CAPTURE_PIPELINE_STORE, or ~/.cache/capture-pipeline/store)")
+SetOpt = typer.Option(None, "--set", help="config KEY=VALUE")
 
 
 def _echo(msg: str) -> None:
@@ -30,16 +31,16 @@ def _echo(msg: str) -> None:
 
 
 def _store(url: Optional[str]):
-    from capture_pipeline.engine.standalone import default_store_url  # noqa: PLC0415
-    from capture_pipeline.store import Store  # noqa: PLC0415
+    from capture_pipeline.engine.standalone import default_store_url
+    from capture_pipeline.store import Store
 
     return Store(url or default_store_url())
 
 
 def _ws_store(workspace: Optional[Path], store: Optional[str]):
     if workspace is not None:
-        from capture_pipeline.engine import workspace as wsmod  # noqa: PLC0415
-        from capture_pipeline.store import Store  # noqa: PLC0415
+        from capture_pipeline.engine import workspace as wsmod
+        from capture_pipeline.store import Store
 
         ws = wsmod.load(workspace, check_paths=False)
         return Store(store or ws.store_url)
@@ -52,10 +53,11 @@ def init(root: Path = typer.Argument(..., help="workspace folder to create"),
          session: Optional[Path] = typer.Option(None, help="a rig calibration session folder (rig 'rig01')"),
          capture: Optional[Path] = typer.Option(None, help="a subject capture folder (subject 'subj01')"),
          meshes: Optional[Path] = typer.Option(None, help="an external mesh sequence for that subject"),
-         rig_dir: Optional[Path] = typer.Option(None, "--rig-dir", help="an exported rig to import instead of calibrating"),
+         rig_dir: Optional[Path] = typer.Option(None, "--rig-dir",
+                                                help="an exported rig to import instead of calibrating"),
          force: bool = typer.Option(False, help="overwrite an existing workspace.toml")):
     """Create a workspace (workspace.toml) and say what to run next."""
-    from capture_pipeline.engine import workspace as wsmod  # noqa: PLC0415
+    from capture_pipeline.engine import workspace as wsmod
 
     rigs, subjects = {}, {}
     if session or rig_dir:
@@ -72,10 +74,10 @@ def init(root: Path = typer.Argument(..., help="workspace folder to create"),
 
 def _runner(workspace: Path, executor: Optional[str], workers: Optional[int], scheduler: Optional[str],
             progress: bool = True):
-    from capture_pipeline.engine import workspace as wsmod  # noqa: PLC0415
-    from capture_pipeline.engine.events import EventLog  # noqa: PLC0415
-    from capture_pipeline.engine.executors import NAMES, make_executor  # noqa: PLC0415
-    from capture_pipeline.engine.runner import Runner  # noqa: PLC0415
+    from capture_pipeline.engine import workspace as wsmod
+    from capture_pipeline.engine.events import EventLog
+    from capture_pipeline.engine.executors import NAMES, make_executor
+    from capture_pipeline.engine.runner import Runner
 
     if executor is not None and executor not in NAMES:
         raise ConfigError(f"--executor: expected one of {', '.join(NAMES)}, found '{executor}'")
@@ -112,8 +114,8 @@ def run(workspace: Path = typer.Option(..., "--workspace", "-w", help="workspace
 def status(workspace: Path = typer.Option(..., "--workspace", "-w"),
            subject: Optional[List[str]] = typer.Option(None, "--subject", "-s")):
     """Per rig/subject and stage: done (cache hit), stale or missing, with artifact ids."""
-    from rich.console import Console  # noqa: PLC0415
-    from rich.table import Table  # noqa: PLC0415
+    from rich.console import Console
+    from rich.table import Table
 
     r = _runner(workspace, "serial", 1, None, progress=False)
     t = Table(title=f"status of {workspace}")
@@ -130,8 +132,8 @@ def status(workspace: Path = typer.Option(..., "--workspace", "-w"),
 def report(workspace: Path = typer.Option(..., "--workspace", "-w"),
            out: Optional[Path] = typer.Option(None, help="output folder (default <workspace>/reports)")):
     """Render the static HTML report (index + one page per stage per rig/subject)."""
-    from capture_pipeline.report.html import Site, render_site  # noqa: PLC0415
-    from capture_pipeline.report.data import pages_from_status  # noqa: PLC0415
+    from capture_pipeline.report.data import pages_from_status
+    from capture_pipeline.report.html import Site, render_site
 
     r = _runner(workspace, "serial", 1, None, progress=False)
     states = r.status()
@@ -158,7 +160,7 @@ def show(ref: str = typer.Argument(..., help="ref name (subject/<id>/<stage>) or
 def checkout(ref: str, out: Path, workspace: Optional[Path] = typer.Option(None, "--workspace", "-w"),
              store: Optional[str] = StoreOpt):
     """Write an artifact's members out as ordinary files (EXR, PNG, OBJ, JSON, npy)."""
-    from capture_pipeline.store.checkout import checkout as do_checkout  # noqa: PLC0415
+    from capture_pipeline.store.checkout import checkout as do_checkout
 
     st = _ws_store(workspace, store)
     files = do_checkout(st.view(st.resolve(ref)), out)
@@ -170,8 +172,10 @@ def verify(workspace: Optional[Path] = typer.Option(None, "--workspace", "-w"), 
            sample: Optional[int] = typer.Option(None, help="re-hash only N randomly chosen blobs"),
            repair: bool = typer.Option(False, help="delete corrupt blobs so the next run recomputes them")):
     """Re-hash blobs and report every corrupt or missing one (exit 1 if any)."""
+    from capture_pipeline.store.verify import verify as do_verify
+
     st = _ws_store(workspace, store)
-    rep = st.verify(sample=sample)
+    rep = do_verify(st, sample=sample)
     for d in rep.missing:
         _echo(f"missing {d}")
     for d in rep.corrupt:
@@ -190,18 +194,21 @@ def verify(workspace: Optional[Path] = typer.Option(None, "--workspace", "-w"), 
 def gc(workspace: Optional[Path] = typer.Option(None, "--workspace", "-w"), store: Optional[str] = StoreOpt,
        yes: bool = typer.Option(False, "--yes", help="really delete (default: dry run)")):
     """Mark from refs, sweep the rest (dry run unless --yes)."""
+    from capture_pipeline.store.gc import gc as do_gc
+
     st = _ws_store(workspace, store)
-    r = st.gc(dry_run=not yes)
-    verb = "would delete" if r["dry_run"] else "deleted"
-    _echo(f"{verb} {r['objects']} object(s) ({r['bytes']} bytes), {r['actions']} action entr(ies),"
-          f" {r['temp_files']} temp file(s)")
+    r = do_gc(st, dry_run=not yes)
+    verb = "would delete" if r.dry_run else "deleted"
+    _echo(f"{verb} {r.objects} object(s) ({r.bytes} bytes), {r.actions} action entr(ies),"
+          f" {r.temp_files} temp file(s)")
 
 
 @app.command("stages")
 def list_stages():
     """List the registered stages, their inputs and config fields."""
-    from capture_pipeline.engine import registry  # noqa: PLC0415
-    import dataclasses  # noqa: PLC0415
+    import dataclasses
+
+    from capture_pipeline.engine import registry
 
     for name, st in registry.all_stages().items():
         ins = ", ".join(getattr(i, "kind", None) and f"raw:{i.kind}" or f"{i.name}<-{'|'.join(i.sources)}"
@@ -219,7 +226,7 @@ def _parse_set(items: Optional[List[str]], stage: str) -> dict:
             raise ConfigError(f"--set {it}: expected KEY=VALUE")
         k, v = it.split("=", 1)
         try:
-            import tomllib  # noqa: PLC0415
+            import tomllib
 
             val = tomllib.loads(f"x = {v}")["x"]
         except Exception:
@@ -230,11 +237,11 @@ def _parse_set(items: Optional[List[str]], stage: str) -> dict:
 
 def _standalone(stage: str, raws: dict, out: Optional[Path], store: Optional[str],
                 overrides: dict, force: bool = False) -> None:
-    from capture_pipeline.store.checkout import checkout as do_checkout  # noqa: PLC0415
-    from capture_pipeline.engine.events import EventLog  # noqa: PLC0415
-    from capture_pipeline.engine.executors import make_executor  # noqa: PLC0415
-    from capture_pipeline.report.data import page_for  # noqa: PLC0415
-    from capture_pipeline.engine.standalone import run_standalone  # noqa: PLC0415
+    from capture_pipeline.engine.events import EventLog
+    from capture_pipeline.engine.executors import make_executor
+    from capture_pipeline.engine.standalone import run_standalone
+    from capture_pipeline.report.data import page_for
+    from capture_pipeline.store.checkout import checkout as do_checkout
 
     st = _store(store)
     ex = make_executor("process")
@@ -251,7 +258,7 @@ def _standalone(stage: str, raws: dict, out: Optional[Path], store: Optional[str
             _echo(f"  {k}: {mt['value']} {mt.get('unit', '')}{flag}")
     _echo(f"{stage}: artifact {view.id[:16]} ({'cache hit' if hit else 'computed'}), store {st.url}")
     if out is not None:
-        from capture_pipeline.report.html import render_single  # noqa: PLC0415
+        from capture_pipeline.report.html import render_single
 
         files = do_checkout(view, out)
         page = page_for(st, "subject" if runner.stages[stage].level == "subject" else "rig",
@@ -262,14 +269,14 @@ def _standalone(stage: str, raws: dict, out: Optional[Path], store: Optional[str
 
 @app.command()
 def ingest(capture_dir: Path, out: Optional[Path] = typer.Option(None, help="write the artifact's files here"),
-           store: Optional[str] = StoreOpt, set_: Optional[List[str]] = typer.Option(None, "--set", help="config KEY=VALUE")):
+           store: Optional[str] = StoreOpt, set_: Optional[List[str]] = SetOpt):
     """Validate a capture folder and index it (report; cache hit the second time)."""
     _standalone("ingest", {"capture": capture_dir}, out, store, _parse_set(set_, "ingest"))
 
 
 @app.command()
 def calibrate(session_dir: Path, out: Path = typer.Option(..., help="write the rig's exports and report here"),
-              store: Optional[str] = StoreOpt, set_: Optional[List[str]] = typer.Option(None, "--set", help="config KEY=VALUE")):
+              store: Optional[str] = StoreOpt, set_: Optional[List[str]] = SetOpt):
     """Calibrate a rig from a calibration session folder."""
     _standalone("calibrate", {"session": session_dir}, out, store, _parse_set(set_, "calibrate"))
 
@@ -280,9 +287,10 @@ def texture(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (C
             out: Path = typer.Option(..., help="output folder (one EXR + PNG preview per frame)"),
             resolution: Optional[int] = typer.Option(None, help="texture size (512 ... 8192)"),
             frames: Optional[str] = typer.Option(None, help="frame range A:B (B exclusive)"),
-            gt_textures: Optional[Path] = typer.Option(None, "--gt-textures",
-                                                       help="ground-truth textures <frame>.exr (synthetic captures' gt/textures): adds an error map and PSNR/SSIM to the report"),
-            store: Optional[str] = StoreOpt, set_: Optional[List[str]] = typer.Option(None, "--set", help="config KEY=VALUE")):
+            gt_textures: Optional[Path] = typer.Option(
+                None, "--gt-textures", help="ground-truth textures <frame>.exr (synthetic captures' gt/textures):"
+                " adds an error map and PSNR/SSIM to the report"),
+            store: Optional[str] = StoreOpt, set_: Optional[List[str]] = SetOpt):
     """Project the views into the template's UV layout for every frame."""
     ov = _parse_set(set_, "texture")
     t = ov.setdefault("texture", {})

@@ -44,8 +44,14 @@ class EventLog:
     def start_progress(self, node: str, total: int) -> None:
         if self.tty:
             if self._progress is None:
-                from rich.progress import (BarColumn, MofNCompleteColumn, Progress,  # noqa: PLC0415
-                                           TextColumn, TimeElapsedColumn, TimeRemainingColumn)
+                from rich.progress import (
+                    BarColumn,
+                    MofNCompleteColumn,
+                    Progress,
+                    TextColumn,
+                    TimeElapsedColumn,
+                    TimeRemainingColumn,
+                )
 
                 self._progress = Progress(TextColumn("{task.description}"), BarColumn(),
                                           MofNCompleteColumn(), TimeElapsedColumn(),

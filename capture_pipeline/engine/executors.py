@@ -50,12 +50,12 @@ def _worker_init() -> None:
     # One thread per worker process: the pool already uses every core.
     for v in _THREAD_VARS:
         os.environ[v] = "1"
-    import logging  # noqa: PLC0415
+    import logging
 
     # progress lines from inside tasks (capture_pipeline.engine.progress) reach the terminal
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     try:
-        import cv2  # noqa: PLC0415
+        import cv2
 
         cv2.setNumThreads(1)
     except ImportError:
@@ -112,7 +112,7 @@ class DaskExecutor:
 
     def _get(self):
         if self._client is None:
-            from dask.distributed import Client, LocalCluster  # noqa: PLC0415
+            from dask.distributed import Client, LocalCluster
 
             if self.scheduler:
                 self._client = Client(self.scheduler)
@@ -123,7 +123,7 @@ class DaskExecutor:
         return self._client
 
     def map(self, fn, items):
-        from dask.distributed import as_completed  # noqa: PLC0415
+        from dask.distributed import as_completed
 
         client = self._get()
         futs = client.map(fn, items, pure=False)

@@ -1,20 +1,27 @@
 """The one place stages register.
 
 Built-in stages are the modules listed in ``BUILTIN``; importing one calls
-:func:`register`.  Modules named in ``$CAPTURE_PIPELINE_STAGES`` (comma-separated) are
-imported too: the way to add a site-specific stage without editing this file;
-``CAPTURE_PIPELINE_NO_BUILTIN=1`` leaves the built-in ones out (engine tests).  Tests register toy stages of their own (never listed here), and the
-runner re-imports a stage's ``module`` in worker processes so every executor sees the
-same registry.
+:func:`register`.  A site adds stages of its own without editing this file in either of
+two ways: an installed distribution declaring modules in the ``capture_pipeline.stages``
+entry-point group (``[project.entry-points."capture_pipeline.stages"] mine =
+"my_site.stages.mine"``; each entry point's module is imported, and a callable it names
+is called), or ``$CAPTURE_PIPELINE_STAGES`` (comma-separated module names).
+``CAPTURE_PIPELINE_NO_BUILTIN=1`` leaves the built-in ones out (engine tests).  Tests
+register toy stages of their own (never listed here), and the runner re-imports a
+stage's ``module`` in worker processes so every executor sees the same registry;
+:func:`isolated` gives a test an empty registry and puts the real one back after.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import importlib.metadata
 import os
+from typing import Iterator
 
-from capture_pipeline.errors import ConfigError
 from capture_pipeline.engine.stage import Stage
+from capture_pipeline.errors import ConfigError
 
 #: Modules whose import registers the stages users see, in DAG order.
 BUILTIN: tuple[str, ...] = (
@@ -24,6 +31,9 @@ BUILTIN: tuple[str, ...] = (
     "stages.import_meshes",
     "stages.texture",
 )
+
+#: The entry-point group through which installed distributions add stages.
+ENTRY_POINT_GROUP = "capture_pipeline.stages"
 
 _STAGES: dict[str, Stage] = {}
 _loaded = False
@@ -38,16 +48,24 @@ def register(stage: Stage) -> Stage:
     return stage
 
 
-def unregister(name: str) -> None:
-    _STAGES.pop(name, None)
+def _load_entry_points() -> None:
+    for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        try:
+            obj = ep.load()
+        except ImportError as exc:
+            raise ConfigError(f"entry point '{ep.name}' ({ep.value}) of group {ENTRY_POINT_GROUP}:"
+                              f" cannot be imported: {exc}") from exc
+        if callable(obj):
+            obj()
 
 
 def load_builtin() -> None:
-    """Import every built-in stage module that exists in this checkout."""
+    """Import every built-in stage module that exists in this checkout, then the site's
+    (entry points, ``$CAPTURE_PIPELINE_STAGES``)."""
     global _loaded
     if _loaded:
         return
-    extra = tuple(m for m in os.environ.get("CAPTURE_PIPELINE_STAGES", "").split(",") if m.strip())
+    extra = tuple(m.strip() for m in os.environ.get("CAPTURE_PIPELINE_STAGES", "").split(",") if m.strip())
     builtin = () if os.environ.get("CAPTURE_PIPELINE_NO_BUILTIN") == "1" else BUILTIN
     for mod in builtin + extra:
         try:
@@ -55,6 +73,7 @@ def load_builtin() -> None:
         except ModuleNotFoundError as exc:
             if exc.name != mod:  # a real missing dependency inside the module
                 raise
+    _load_entry_points()
     _loaded = True
 
 
@@ -71,3 +90,19 @@ def get(name: str, module: str | None = None) -> Stage:
 def all_stages() -> dict[str, Stage]:
     load_builtin()
     return dict(_STAGES)
+
+
+@contextlib.contextmanager
+def isolated() -> Iterator[None]:
+    """An empty registry that loads nothing by itself (tests register toy stages in it);
+    the registry as it was afterwards."""
+    global _loaded
+    saved, saved_loaded = dict(_STAGES), _loaded
+    _STAGES.clear()
+    _loaded = True
+    try:
+        yield
+    finally:
+        _STAGES.clear()
+        _STAGES.update(saved)
+        _loaded = saved_loaded

@@ -1,39 +1,30 @@
-"""The DAG runner: plans nodes from the registry and a workspace, runs what is missing.
+"""Running the planned DAG: waves of nodes, tasks, chunk fan-out, status.
 
-A node is ``(stage, level, owner)``; its ref is ``<level>/<owner>/<stage>``.  Edges come
-from the stages' declared inputs.  For each node the runner computes the action key
-``digest(stage, VERSION, canonical config, input artifact ids)``; a hit (whose blobs
-are all present) is skipped, a miss becomes one task (or one task per frame chunk for
-chunked stages, each with its own action key, so a killed run resumes per chunk).  The
-action entry is written last, after the artifact, and refs after that.
+:class:`Runner` takes the nodes :class:`~capture_pipeline.engine.plan.Planner` gives and
+runs them in waves of nodes whose inputs are done.  A node whose action key hits (all
+blobs present) is skipped; a miss becomes one task (or one task per frame chunk for
+chunked stages, each with its own action key, so a killed run resumes per chunk, then
+``finalize`` here).  Tasks carry only ids, config JSON and chunk ranges: :func:`execute`
+opens the store in whatever process runs it.  The action entry is written last, after
+the artifact, and refs after that.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from capture_pipeline.engine import registry
-from capture_pipeline.engine.artifacts import RawView, hash_raw, merge_results, write_result
-from capture_pipeline.errors import ConfigError, PipelineError, StageError
+from capture_pipeline.engine.artifacts import RawView, merge_results, write_result
 from capture_pipeline.engine.events import EventLog
 from capture_pipeline.engine.executors import Executor, SerialExecutor, iter_chunks
-from capture_pipeline.store.hashing import digest_json
-from capture_pipeline.engine.stage import Input, Inputs, Raw, Stage, config_from_dict, config_to_dict
-from capture_pipeline.store import Store, open_store
+from capture_pipeline.engine.memo import StoreMemo
+from capture_pipeline.engine.plan import Node, Planner, action_key, provenance
+from capture_pipeline.engine.stage import Inputs, config_from_dict
 from capture_pipeline.engine.workspace import Owner, Workspace
-
-
-@dataclass(frozen=True)
-class Node:
-    stage: str
-    level: str
-    owner: str
-
-    @property
-    def ref(self) -> str:
-        return f"{self.level}/{self.owner}/{self.stage}"
+from capture_pipeline.errors import ConfigError, PipelineError, StageError
+from capture_pipeline.store import Store, open_store
 
 
 @dataclass(frozen=True)
@@ -50,19 +41,8 @@ class Task:
     force: bool = False
 
 
-def _provenance(stage: Stage, params: dict, inputs: dict, chunk=None) -> dict:
-    p = {"stage": stage.name, "version": stage.version, "params": params,
-         "inputs": {k: (v[1] if v else None) for k, v in sorted(inputs.items())}}
-    if chunk is not None:
-        p["chunk"] = list(chunk)
-    return p
-
-
-def action_key(stage: Stage, params: dict, inputs: dict, chunk=None) -> str:
-    return digest_json(_provenance(stage, params, inputs, chunk))
-
-
-def open_inputs(store: Store, stage: Stage, inputs: dict) -> Inputs:
+def open_inputs(store: Store, inputs: dict) -> Inputs:
+    """A task's input slots as views, with the store's memo."""
     out = Inputs()
     for slot, v in inputs.items():
         if v is None:
@@ -71,6 +51,7 @@ def open_inputs(store: Store, stage: Stage, inputs: dict) -> Inputs:
             out[slot] = RawView(store, v[1], v[2])
         else:
             out[slot] = store.view(v[1])
+    out.memo = StoreMemo(store)
     return out
 
 
@@ -78,7 +59,7 @@ def _deterministic_numerics():
     """BLAS reductions are ordered by the thread count; one BLAS thread in every task makes
     results the same bytes whether a worker process (one thread) or the main process (every
     core) ran it.  OpenCV and torch element-wise work keep their threads."""
-    from threadpoolctl import threadpool_limits  # noqa: PLC0415
+    from threadpoolctl import threadpool_limits
 
     return threadpool_limits(limits=1, user_api="blas")
 
@@ -94,8 +75,8 @@ def execute(task: Task) -> tuple[str, dict]:
             if hit:
                 return hit, {}
         cfg = config_from_dict(stage.config, task.params, f"stage {stage.name} config")
-        inputs = open_inputs(store, stage, task.inputs)
-        prov = _provenance(stage, task.params, task.inputs, task.chunk)
+        inputs = open_inputs(store, task.inputs)
+        prov = provenance(stage, task.params, task.inputs, task.chunk)
         try:
             with _deterministic_numerics():
                 if task.chunk is None:
@@ -116,10 +97,26 @@ def execute(task: Task) -> tuple[str, dict]:
 @dataclass
 class NodeState:
     node: Node
-    status: str                 # done | stale | missing | blocked
+    status: str                 # done | stale | missing
     artifact_id: str | None = None
     key: str | None = None
     ref_id: str | None = None
+
+
+@dataclass
+class _Running:
+    """A node of the current wave that missed the cache: its key, config and inputs, and
+    (chunked stages) the chunk artifact ids as they arrive."""
+
+    node: Node
+    key: str
+    params: dict
+    ins: dict
+    t0: float
+    n_tasks: int = 1
+    chunk_ids: list[str | None] | None = None   # chunked stages only
+    config: Any = None                          # chunked: for finalize
+    inputs: Inputs | None = None                # chunked: for finalize
 
 
 class Runner:
@@ -132,157 +129,27 @@ class Runner:
         self.executor = executor or SerialExecutor()
         self.events = events or EventLog(None, progress=False)
         self.stages = registry.all_stages()
-        self._avail: dict[tuple[str, str, str], bool] = {}
-        self._raw_ids: dict[str, tuple[str, str]] = {}
-
-    # ------------------------------------------------------------ planning
-    def owner(self, level: str, oid: str) -> Owner:
-        return (self.ws.rigs if level == "rig" else self.ws.subjects)[oid]
-
-    def _slot_owner(self, src: Stage, owner: Owner) -> Owner | None:
-        if src.level == owner.level:
-            return owner
-        if src.level == "rig" and owner.level == "subject":
-            return self.ws.rigs.get(owner.rig) if owner.rig else None
-        return None  # a rig stage cannot consume a subject stage
+        self.planner = Planner(ws, self.stages, self.store)
 
     def available(self, name: str, owner: Owner) -> bool:
-        k = (name, owner.level, owner.id)
-        if k in self._avail:
-            return self._avail[k]
-        self._avail[k] = False  # cycle guard
-        st = self.stages.get(name)
-        ok = st is not None and st.level == owner.level
-        if ok:
-            for inp in st.inputs:
-                if isinstance(inp, Raw):
-                    if inp.kind not in owner.raws and not inp.optional:
-                        ok = False
-                elif self._choose(inp, owner) is None and not inp.optional:
-                    ok = False
-        self._avail[k] = ok
-        return ok
-
-    def _choose(self, inp: Input, owner: Owner) -> Node | None:
-        for src in inp.sources:
-            st = self.stages.get(src)
-            if st is None:
-                continue
-            so = self._slot_owner(st, owner)
-            if so is not None and self.available(src, so):
-                return Node(src, so.level, so.id)
-        return None
-
-    def deps(self, node: Node) -> dict[str, Any]:
-        """slot -> Node | ("raw", kind, path) | None."""
-        st = self.stages[node.stage]
-        owner = self.owner(node.level, node.owner)
-        out: dict[str, Any] = {}
-        for inp in st.inputs:
-            if isinstance(inp, Raw):
-                out[inp.name] = ("raw", inp.kind, owner.raws[inp.kind]) if inp.kind in owner.raws else None
-            else:
-                out[inp.name] = self._choose(inp, owner)
-        return out
+        return self.planner.available(name, owner)
 
     def plan(self, subjects: list[str] | None = None, until: str | None = None,
              only: str | None = None) -> list[Node]:
-        """Nodes to consider, in topological order."""
-        for name in (until, only):
-            if name is not None and name not in self.stages:
-                raise ConfigError(f"unknown stage '{name}'; known stages: {', '.join(sorted(self.stages))}")
-        for s in subjects or []:
-            if s not in self.ws.subjects:
-                raise ConfigError(f"{self.ws.source or 'workspace'}: unknown subject '{s}';"
-                                  f" expected one of {sorted(self.ws.subjects)}")
-        owners: list[Owner] = []
-        sel = subjects or list(self.ws.subjects)
-        rigs = list(self.ws.rigs) if not subjects else sorted({self.ws.subjects[s].rig for s in sel if self.ws.subjects[s].rig})
-        owners += [self.ws.rigs[r] for r in rigs]
-        owners += [self.ws.subjects[s] for s in sel]
-        roots = [Node(n, o.level, o.id) for o in owners for n in self.stages
-                 if self.available(n, o)]
-        if only:
-            roots = [r for r in roots if r.stage == only]
-            if not roots:
-                raise ConfigError(f"--only {only}: this stage cannot run for the selected rigs/subjects"
-                                  f" (its inputs are not configured)")
-            return roots
-        seen: dict[Node, None] = {}
-
-        def visit(n: Node) -> None:
-            if n in seen:
-                return
-            for d in self.deps(n).values():
-                if isinstance(d, Node):
-                    visit(d)
-            seen[n] = None
-
-        if until:
-            targets = [r for r in roots if r.stage == until]
-            if not targets:
-                raise ConfigError(f"--until {until}: this stage cannot run for the selected rigs/subjects")
-        else:
-            targets = roots
-        for t in targets:
-            visit(t)
-        return list(seen)
-
-    def check_config(self, nodes: list[Node]) -> None:
-        """Every config override valid and every raw path present, before anything runs."""
-        src = self.ws.source or "workspace"
-        for name in self.ws.stage_overrides:
-            if name not in self.stages:
-                raise ConfigError(f"{src} [stages.{name}]: unknown stage; known stages: {', '.join(sorted(self.stages))}")
-        for o in list(self.ws.rigs.values()) + list(self.ws.subjects.values()):
-            for name in o.overrides:
-                if name not in self.stages:
-                    raise ConfigError(f"{src} [{o.level}s.{o.id}.stages.{name}]: unknown stage")
-            for kind, p in o.raws.items():
-                if not p.exists():
-                    raise ConfigError(f"{src} [{o.level}s.{o.id}].{kind}: path '{p}' does not exist")
-        for n in nodes:
-            self.params(n)
-
-    # ------------------------------------------------------------ keys
-    def raw_id(self, kind: str, path) -> tuple[str, str]:
-        k = str(path)
-        if k not in self._raw_ids:
-            self._raw_ids[k] = hash_raw(self.store, path, kind)
-        return self._raw_ids[k]
-
-    def params(self, node: Node) -> dict:
-        st = self.stages[node.stage]
-        owner = self.owner(node.level, node.owner)
-        where = (f"{self.ws.source or 'workspace'} [stages.{node.stage}]")
-        return config_to_dict(config_from_dict(st.config, self.ws.overrides_for(owner, node.stage), where))
-
-    def task_inputs(self, node: Node, done: dict[Node, str]) -> dict | None:
-        ins: dict[str, Any] = {}
-        for slot, d in self.deps(node).items():
-            if d is None:
-                ins[slot] = None
-            elif isinstance(d, Node):
-                if d not in done:
-                    return None
-                ins[slot] = ["artifact", done[d], d.ref]
-            else:
-                rid, loc = self.raw_id(d[1], d[2])
-                ins[slot] = ["raw", rid, loc]
-        return ins
+        return self.planner.plan(subjects, until, only)
 
     # ------------------------------------------------------------ status
     def status(self, subjects: list[str] | None = None) -> list[NodeState]:
+        pl = self.planner
         done: dict[Node, str] = {}
         out = []
-        for n in self.plan(subjects):
-            st = self.stages[n.stage]
+        for n in pl.plan(subjects):
             ref_id = self.store.get_ref(n.ref)
-            ins = self.task_inputs(n, done)
+            ins = pl.task_inputs(n, done)
             if ins is None:
                 out.append(NodeState(n, "stale" if ref_id else "missing", ref_id, None, ref_id))
                 continue
-            key = action_key(st, self.params(n), ins)
+            key = pl.key(n, ins)
             hit = self.store.lookup_action(key)
             if hit:
                 done[n] = hit
@@ -291,29 +158,35 @@ class Runner:
                 out.append(NodeState(n, "stale" if ref_id else "missing", ref_id, key, ref_id))
         return out
 
+    def _status_of(self, n: Node, done: dict[Node, str]) -> str | None:
+        """The cached artifact of ``n`` (and of its inputs, recorded in ``done``), or None."""
+        pl = self.planner
+        if pl.task_inputs(n, done) is None:
+            for d in pl.deps(n).values():
+                if isinstance(d, Node) and d not in done and self._status_of(d, done) is None:
+                    return None
+        hit = self.store.lookup_action(pl.key(n, pl.task_inputs(n, done)))  # type: ignore[arg-type]
+        if hit:
+            done[n] = hit
+        return hit
+
     # ------------------------------------------------------------ running
     def run(self, subjects: list[str] | None = None, until: str | None = None,
             only: str | None = None, force: tuple[str, ...] = ()) -> dict[Node, str]:
-        for f in force:
-            if f not in self.stages:
-                raise ConfigError(f"--force {f}: unknown stage; known stages: {', '.join(sorted(self.stages))}")
-        nodes = self.plan(subjects, until, only)
-        self.check_config(nodes)
+        pl = self.planner
+        pl.check_force(force)
+        nodes = pl.plan(subjects, until, only)
+        pl.check_config(nodes)
         ev = self.events
         ev.emit("run_start", nodes=[n.ref for n in nodes], executor=self.executor.name)
         t0 = time.time()
         done: dict[Node, str] = {}
         if only:  # inputs must already be done
             for n in nodes:
-                for slot, d in self.deps(n).items():
-                    if isinstance(d, Node):
-                        st = self.status_of(d, done)
-                        if st is None:
-                            raise ConfigError(f"--only {only}: input '{slot}' ({d.ref}) is not done; run it first")
-        depth: dict[Node, int] = {}
-        for n in nodes:
-            ds = [d for d in self.deps(n).values() if isinstance(d, Node) and d in depth]
-            depth[n] = 1 + max((depth[d] for d in ds), default=-1)
+                for slot, d in pl.deps(n).items():
+                    if isinstance(d, Node) and self._status_of(d, done) is None:
+                        raise ConfigError(f"--only {only}: input '{slot}' ({d.ref}) is not done; run it first")
+        depth = pl.depths(nodes)
         try:
             for level in sorted(set(depth.values())):
                 self._run_wave([n for n in nodes if depth[n] == level], done, force)
@@ -325,32 +198,17 @@ class Runner:
         ev.emit("run_end", seconds=round(time.time() - t0, 3))
         return done
 
-    def status_of(self, n: Node, done: dict[Node, str]) -> str | None:
-        ins = self.task_inputs(n, done)
-        if ins is None:
-            for d in self.deps(n).values():
-                if isinstance(d, Node) and d not in done:
-                    aid = self.status_of(d, done)
-                    if aid is None:
-                        return None
-            ins = self.task_inputs(n, done)
-        key = action_key(self.stages[n.stage], self.params(n), ins)  # type: ignore[arg-type]
-        hit = self.store.lookup_action(key)
-        if hit:
-            done[n] = hit
-        return hit
-
     def _run_wave(self, nodes: list[Node], done: dict[Node, str], force: tuple[str, ...]) -> None:
-        ev = self.events
+        ev, pl = self.events, self.planner
         tasks: list[Task] = []
         owners: list[tuple[Node, int | None]] = []   # which node (and chunk no.) each task is
-        chunked: dict[Node, dict] = {}
+        running: dict[Node, _Running] = {}
         for n in nodes:
             st = self.stages[n.stage]
-            ins = self.task_inputs(n, done)
+            ins = pl.task_inputs(n, done)
             if ins is None:
                 continue  # an upstream node failed or was not selected
-            params = self.params(n)
+            params = pl.params(n)
             key = action_key(st, params, ins)
             forced = n.stage in force
             if not forced:
@@ -365,10 +223,10 @@ class Runner:
             if st.chunked is None:
                 tasks.append(Task(self.store.url, st.name, st.module, params, ins, key, None, forced))
                 owners.append((n, None))
-                chunked[n] = {"t0": time.time(), "key": key, "params": params, "ins": ins, "n": 1}
+                running[n] = _Running(n, key, params, ins, time.time())
             else:
                 cfg = config_from_dict(st.config, params, f"stage {st.name} config")
-                inputs = open_inputs(self.store, st, ins)
+                inputs = open_inputs(self.store, ins)
                 nf = int(st.chunked.n_frames(inputs, cfg))
                 size = int(getattr(cfg, "chunk_frames", 0) or st.chunked.chunk_frames)
                 ranges = list(iter_chunks(nf, size))
@@ -377,42 +235,46 @@ class Runner:
                     tasks.append(Task(self.store.url, st.name, st.module, params, ins, ck,
                                       (r.start, r.stop), forced))
                     owners.append((n, ci))
-                chunked[n] = {"t0": time.time(), "key": key, "params": params, "ins": ins,
-                              "n": len(ranges), "ids": [None] * len(ranges), "cfg": cfg,
-                              "inputs": inputs}
+                running[n] = _Running(n, key, params, ins, time.time(), len(ranges),
+                                      [None] * len(ranges), cfg, inputs)
                 ev.start_progress(n.ref, len(ranges))
-        if not tasks and not chunked:
+        if not running:
             return
         counts: dict[Node, int] = {}
         for i, (aid, timings) in self.executor.map(execute, tasks):
             n, ci = owners[i]
             counts[n] = counts.get(n, 0) + 1
-            info = chunked[n]
+            r = running[n]
             if ci is None:
                 done[n] = aid
-                self._finish(n, aid, info, timings)
+                self._finish(r, aid, timings)
             else:
-                info["ids"][ci] = aid
+                r.chunk_ids[ci] = aid  # type: ignore[index]
                 ev.emit("chunk_done", node=n.ref, chunk=list(tasks[i].chunk), artifact=aid,
                         timings=timings)
-                ev.advance(n.ref, counts[n], info["n"])
-        for n, info in chunked.items():
-            if "ids" not in info:
-                continue
-            st = self.stages[n.stage]
-            with self.store.lock(info["key"]):
-                chunks = [self.store.view(c) for c in info["ids"]]
-                with _deterministic_numerics():
-                    final = st.chunked.finalize(info["inputs"], info["cfg"], chunks) if st.chunked.finalize else None  # type: ignore[union-attr]
-                prov = _provenance(st, info["params"], info["ins"])
-                prov["chunks"] = list(info["ids"])
-                aid = merge_results(self.store, info["ids"], final, prov, schema=st.name)
-                self.store.record_action(info["key"], aid)
-            done[n] = aid
-            self._finish(n, aid, info, final.timings if final is not None else {})
+                ev.advance(n.ref, counts[n], r.n_tasks)
+        for n, r in running.items():
+            if r.chunk_ids is not None:
+                done[n] = aid = self._finalize(r)
 
-    def _finish(self, n: Node, aid: str, info: dict, timings: dict | None = None) -> None:
-        self.store.set_ref(n.ref, aid)
-        self.events.emit("stage_end", node=n.ref, artifact=aid,
-                         seconds=round(time.time() - info["t0"], 3), chunks=info["n"],
-                         timings=timings or {})
+    def _finalize(self, r: _Running) -> str:
+        """Merge a chunked node's chunk artifacts with its ``finalize`` Result."""
+        st = self.stages[r.node.stage]
+        ids: list[str] = list(r.chunk_ids)  # type: ignore[arg-type]
+        with self.store.lock(r.key):
+            chunks = [self.store.view(c) for c in ids]
+            final = None
+            if st.chunked.finalize:  # type: ignore[union-attr]
+                with _deterministic_numerics():
+                    final = st.chunked.finalize(r.inputs, r.config, chunks)  # type: ignore[union-attr]
+            prov = provenance(st, r.params, r.ins)
+            prov["chunks"] = ids
+            aid = merge_results(self.store, ids, final, prov, schema=st.name)
+            self.store.record_action(r.key, aid)
+        self._finish(r, aid, final.timings if final is not None else {})
+        return aid
+
+    def _finish(self, r: _Running, aid: str, timings: dict) -> None:
+        self.store.set_ref(r.node.ref, aid)
+        self.events.emit("stage_end", node=r.node.ref, artifact=aid,
+                         seconds=round(time.time() - r.t0, 3), chunks=r.n_tasks, timings=timings)

@@ -11,6 +11,11 @@ runner turns into an artifact.
 Chunked stages (``Chunked``) map over frame ranges: the runner calls ``run_chunk`` once
 per chunk (possibly in another process or on another machine, with only artifact ids
 and the range passed along) and ``finalize`` once with views of all chunk artifacts.
+
+Bytes that depend on content alone and are costly to build (the texture stage's texel
+map of a UV layout) go through ``inputs.memo`` (:class:`Memo`): built once per content
+key, shared by every task and process, and referenced from a Result with
+:meth:`Result.memo`.  A stage never sees the store.
 """
 
 from __future__ import annotations
@@ -205,11 +210,56 @@ class RawFolder(Protocol):
     def size(self, rel: str) -> int: ...
 
 
+@dataclass(frozen=True)
+class Memoised:
+    """Bytes a :class:`Memo` holds for a content key: their digest and size (what
+    :meth:`Result.memo` references), a local file holding them when there is one (for
+    memory-mapping), and :meth:`bytes`."""
+
+    key: str
+    digest: str
+    size: int
+    path: str | None = None
+    read: Callable[[], bytes] = field(default=lambda: b"", repr=False, compare=False)
+
+    def bytes(self) -> bytes:
+        return self.read()
+
+
+class Memo(Protocol):
+    """Content-keyed bytes shared by every task, process and subject (``inputs.memo``).
+
+    ``get(key, build, schema=, name=)`` returns the bytes stored for ``key`` (a 64-hex
+    content digest that names everything they depend on, versions included), calling
+    ``build()`` to make them only when they are not there yet; the runner's memo keeps
+    them in the store as an artifact of ``schema`` with the one member ``name``.
+    ``lookup(key)`` is the same without building.
+    """
+
+    def get(self, key: str, build: Callable[[], bytes], *, schema: str, name: str,
+            attrs: dict | None = None, media_type: str = "") -> Memoised: ...
+    def lookup(self, key: str) -> Memoised | None: ...
+
+
 class Inputs(dict):
-    """``name -> ArtifactView | RawFolder | None`` for each declared slot."""
+    """``name -> ArtifactView | RawFolder | None`` for each declared slot, and the
+    :class:`Memo` (the runner's; an in-process one for Inputs built by hand)."""
 
     rig_id: str | None = None
     subject_id: str | None = None
+
+    @property
+    def memo(self) -> Memo:
+        m = self.__dict__.get("_memo")
+        if m is None:
+            from capture_pipeline.engine.memo import LocalMemo
+
+            m = self.__dict__["_memo"] = LocalMemo()
+        return m
+
+    @memo.setter
+    def memo(self, memo: Memo) -> None:
+        self.__dict__["_memo"] = memo
 
 
 # ---------------------------------------------------------------- what stages return
@@ -274,6 +324,11 @@ class Result:
     def ref(self, name: str, digest: str, size: int) -> None:
         """Reference a blob already known to the store (e.g. a raw file) without copying."""
         self._add(name, {"kind": "ref", "digest": digest, "size": int(size)})
+
+    def memo(self, name: str, m: Memoised) -> None:
+        """Reference memoised bytes (``inputs.memo.get``): a ``ref`` member, which keeps
+        them (and their memo artifact) alive for ``gc`` while this artifact lives."""
+        self.ref(name, m.digest, m.size)
 
     def metric(self, key: str, value: Any, *, threshold: float | None = None,
                compare: str = "<=", unit: str = "", label: str = "",

@@ -11,12 +11,13 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from capture_pipeline.errors import ConfigError
 from capture_pipeline.engine.events import EventLog
 from capture_pipeline.engine.executors import Executor
-from capture_pipeline.engine.runner import Node, Runner
-from capture_pipeline.store import Store, StoredArtifact
+from capture_pipeline.engine.plan import Node
+from capture_pipeline.engine.runner import Runner
 from capture_pipeline.engine.workspace import RIG_RAW_KINDS, Owner, Workspace
+from capture_pipeline.errors import ConfigError
+from capture_pipeline.store import Store, StoredArtifact
 
 ADHOC = "adhoc"
 

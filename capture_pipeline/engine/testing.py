@@ -10,10 +10,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from capture_pipeline.store.hashing import digest_file
-from capture_pipeline.errors import InputError
 from capture_pipeline.engine.standalone import run_standalone
+from capture_pipeline.errors import InputError
 from capture_pipeline.store import Store, StoredArtifact
+from capture_pipeline.store.hashing import digest_file
 
 
 class DirFolder:
@@ -46,9 +46,6 @@ class DirFolder:
 
     def size(self, rel: str) -> int:
         return (self.root / rel).stat().st_size
-
-    def path(self, rel: str) -> str:
-        return str(self.root / rel)
 
 
 def run_stage(name: str, raws: dict, store: Store | str, overrides: dict | None = None,

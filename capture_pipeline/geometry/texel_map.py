@@ -17,7 +17,9 @@ the texel of flat index ``k`` is ``img.reshape(-1)[k]``; its UV centre follows
 
 The map depends only on the UV layout (``uvs``, ``face_uvs``), the resolution and the
 gutter width; :func:`layout_digest` content-addresses it and :func:`get_texel_map` keeps
-an in-process memo so every frame and subject of a topology reuses one build.
+an in-process memo so every frame and subject of a topology reuses one build, and, given
+a stage's ``inputs.memo``, shares its serialised bytes (:meth:`TexelMap.to_bytes`) with
+every other process through it.  Nothing here knows the store.
 """
 
 from __future__ import annotations
@@ -204,71 +206,61 @@ _MEMO: "OrderedDict[str, TexelMap]" = OrderedDict()
 _MEMO_LOCK = threading.Lock()
 #: Maps kept in memory per process (an 8K map is ~0.6 GB).
 MEMO_SIZE = 3
+#: The member name and schema of a texel map kept in a stage's memo.
+MEMO_MEMBER = "texel_map.npz"
+MEMO_SCHEMA = "texel_map"
 
 
-def get_texel_map(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int, gutter: int = 4,
-                  store=None) -> TexelMap:
-    """:func:`build_texel_map`, memoised in-process by :func:`layout_digest` and, with a
-    ``store`` (:class:`capture_pipeline.store.Store`), kept there content-addressed: the
-    action key ``layout_digest`` names an artifact (schema ``texel_map``) whose member
-    ``texel_map.npz`` is the serialised map, so every process, frame and subject with
-    this layout reads it instead of rebuilding it (a miss, e.g. after GC, rebuilds)."""
-    key = layout_digest(uvs, face_uvs, resolution, gutter)
+def _recall(key: str) -> "TexelMap | None":
     with _MEMO_LOCK:
         tm = _MEMO.get(key)
         if tm is not None:
             _MEMO.move_to_end(key)
-    if tm is not None:
-        # memoised from another store (or none): this store must hold it too, or the
-        # artifacts that reference it would differ with the process's history
-        if store is not None and store.lookup_action(key) is None:
-            _to_store(store, key, tm)
-        return tm
-    tm = _from_store(store, key) if store is not None else None
-    if tm is None:
-        tm = build_texel_map(uvs, face_uvs, resolution, gutter)
-        if store is not None:
-            _to_store(store, key, tm)
-    with _MEMO_LOCK:
-        _MEMO[key] = tm
-        while len(_MEMO) > MEMO_SIZE:
-            _MEMO.popitem(last=False)
     return tm
 
 
-def _from_store(store, key: str) -> "TexelMap | None":
-    aid = store.lookup_action(key)
-    if aid is None:
-        return None
+def _remember(key: str, tm: TexelMap) -> None:
+    with _MEMO_LOCK:
+        _MEMO[key] = tm
+        _MEMO.move_to_end(key)
+        while len(_MEMO) > MEMO_SIZE:
+            _MEMO.popitem(last=False)
+
+
+def get_texel_map(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int, gutter: int = 4,
+                  memo=None) -> TexelMap:
+    """:func:`build_texel_map`, memoised in-process by :func:`layout_digest` and, given
+    ``memo`` (a stage's ``inputs.memo``, :class:`capture_pipeline.engine.stage.Memo`),
+    kept there under that key as ``texel_map.npz``: every process, frame and subject with
+    this layout reads it (memory-mapped when it is a local file) instead of rebuilding it.
+    A map already in this process's memo is still handed to ``memo`` when it lacks it, so
+    what an artifact references does not depend on what the process ran before."""
+    key = layout_digest(uvs, face_uvs, resolution, gutter)
+    tm = _recall(key)
+    if memo is not None:
+        built: list[TexelMap] = []
+
+        def build() -> bytes:
+            built.append(tm if tm is not None else build_texel_map(uvs, face_uvs, resolution, gutter))
+            return built[0].to_bytes()
+
+        m = memo.get(key, build, schema=MEMO_SCHEMA, name=MEMO_MEMBER, media_type="application/x-npz",
+                     attrs={"resolution": int(resolution), "gutter": int(gutter), "layout_digest": key})
+        if tm is None:
+            tm = built[0] if built else _open_memoised(m, key)
+    if tm is None:
+        tm = build_texel_map(uvs, face_uvs, resolution, gutter)
+    _remember(key, tm)
+    return tm
+
+
+def _open_memoised(m, key: str) -> "TexelMap | None":
+    """The map in memoised bytes ``m``, or None (then built here) when they do not hold it."""
     try:
-        view = store.view(aid)
-        e = view.entry("texel_map.npz")
-        path = store.blob_path(e["digest"]) if hasattr(store, "blob_path") else None
-        tm = TexelMap.open(path) if path else TexelMap.from_bytes(view.bytes("texel_map.npz"))
-    except Exception:  # a damaged entry is a miss: rebuild and overwrite
+        tm = TexelMap.open(m.path) if m.path else TexelMap.from_bytes(m.bytes())
+    except Exception:  # damaged bytes: `verify` reports them; this process builds its own
         return None
     return tm if tm.digest == key else None
-
-
-def _to_store(store, key: str, tm: TexelMap) -> None:
-    data = tm.to_bytes()
-    d = store.put_blob(data)
-    aid = store.put_manifest({
-        "schema": "texel_map", "schema_version": 1,
-        "attrs": {"resolution": tm.resolution, "gutter": tm.gutter, "n_texels": tm.n,
-                  "layout_digest": key},
-        "members": {"texel_map.npz": {"kind": "file", "digest": d, "size": len(data),
-                                      "media_type": "application/x-npz"}}})
-    store.record_action(key, aid)
-
-
-def stored_digest(store, key: str) -> "tuple[str, int] | None":
-    """``(blob digest, size)`` of the stored texel map for ``key``, if present."""
-    aid = store.lookup_action(key) if store is not None else None
-    if aid is None:
-        return None
-    e = store.get_manifest(aid)["members"]["texel_map.npz"]
-    return e["digest"], int(e["size"])
 
 
 def interpolate(tm: TexelMap, corner_values: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -117,7 +117,7 @@ def decode_table(dtype: np.dtype, transfer: str) -> np.ndarray:
 
 
 def _video_frame(view, digest: str, ext: str, frame: int) -> np.ndarray:
-    frames = _decode_video(view.store if hasattr(view, "store") else None, digest, view)
+    frames = _decode_video(view, digest)
     if frame >= len(frames):
         raise InputError(f"video {digest[:12]}: has {len(frames)} frames, frame {frame} requested")
     return frames[frame]
@@ -126,8 +126,9 @@ def _video_frame(view, digest: str, ext: str, frame: int) -> np.ndarray:
 _VIDEO_CACHE: dict[str, list] = {}
 
 
-def _decode_video(_store, digest: str, view) -> list:
-    """All frames of a (small) video as RGB uint8 arrays, cached per process by digest."""
+def _decode_video(view, digest: str) -> list:
+    """All frames of a (small) video (blob ``digest`` of the ingest ``view``) as RGB uint8
+    arrays, cached per process by digest: the last video decoded is kept."""
     if digest not in _VIDEO_CACHE:
         _VIDEO_CACHE.clear()
         _VIDEO_CACHE[digest] = decode_video_bytes(view.blob(digest), digest[:12])
@@ -135,7 +136,7 @@ def _decode_video(_store, digest: str, view) -> list:
 
 
 def decode_video_bytes(data: bytes, name: str) -> list:
-    import av  # noqa: PLC0415
+    import av
 
     try:
         with av.open(io.BytesIO(data)) as c:

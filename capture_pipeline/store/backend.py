@@ -25,7 +25,6 @@ class Backend(Protocol):
     def read(self, key: str) -> bytes: ...
     def create(self, key: str, data: bytes, readonly: bool = True) -> bool:
         """Write ``key`` unless it exists; True when this call wrote it."""
-    def create_from_file(self, key: str, path: str) -> bool: ...
     def replace(self, key: str, data: bytes) -> None:
         """Atomically (re)write a mutable key."""
     def delete(self, key: str) -> None: ...
@@ -54,18 +53,13 @@ class LocalBackend:
     def read(self, key: str) -> bytes:
         return self._p(key).read_bytes()
 
-    def _write_atomic(self, key: str, data: bytes | None, src: str | None, readonly: bool) -> None:
+    def _write_atomic(self, key: str, data: bytes, readonly: bool) -> None:
         p = self._p(key)
         p.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=".tmp-", suffix=".part")
         try:
             with os.fdopen(fd, "wb") as f:
-                if data is not None:
-                    f.write(data)
-                else:
-                    with open(src, "rb") as s:  # type: ignore[arg-type]
-                        while chunk := s.read(8 << 20):
-                            f.write(chunk)
+                f.write(data)
                 f.flush()
                 os.fsync(f.fileno())
             if readonly:
@@ -90,17 +84,11 @@ class LocalBackend:
     def create(self, key: str, data: bytes, readonly: bool = True) -> bool:
         if self._p(key).exists():
             return False
-        self._write_atomic(key, bytes(data), None, readonly)
-        return True
-
-    def create_from_file(self, key: str, path: str) -> bool:
-        if self._p(key).exists():
-            return False
-        self._write_atomic(key, None, path, True)
+        self._write_atomic(key, bytes(data), readonly)
         return True
 
     def replace(self, key: str, data: bytes) -> None:
-        self._write_atomic(key, bytes(data), None, False)
+        self._write_atomic(key, bytes(data), False)
 
     def delete(self, key: str) -> None:
         p = self._p(key)
@@ -169,12 +157,6 @@ class FsspecBackend:
                 return False
             self.fs.pipe_file(p, bytes(data))
         return True
-
-    def create_from_file(self, key: str, path: str) -> bool:
-        if self.fs.exists(self._p(key)):
-            return False
-        with open(path, "rb") as f:
-            return self.create(key, f.read())
 
     def replace(self, key: str, data: bytes) -> None:
         self.fs.pipe_file(self._p(key), bytes(data))

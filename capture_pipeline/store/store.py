@@ -10,9 +10,11 @@ Layout under the backend root (dvc-objects style)::
     locks/                 per-action-key lock files (local disk)
 
 An artifact is a canonical JSON manifest (see :func:`build_manifest`); its id is the
-digest of the manifest bytes.  Write order makes a crash at any moment harmless: member
-blobs, then the manifest, then the action entry, then refs.  A manifest without an
-action entry is garbage for ``gc``; an action entry whose blobs are gone is a miss.
+digest of the manifest bytes, and :meth:`Store.put_artifact` is the one place manifests
+are written.  Write order makes a crash at any moment harmless: member blobs, then the
+manifest, then the action entry, then refs.  A manifest without an action entry is
+garbage for ``gc``; an action entry whose blobs are gone is a miss.  ``verify`` and
+``gc`` are functions over a Store (:mod:`.verify`, :mod:`.gc`).
 """
 
 from __future__ import annotations
@@ -22,15 +24,14 @@ import fcntl
 import io
 import json
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
 from capture_pipeline.errors import StoreError
-from capture_pipeline.store.hashing import HashCache, canonical_json, digest_bytes, digest_file
 from capture_pipeline.store.backend import Backend, LocalBackend, open_backend
+from capture_pipeline.store.hashing import HashCache, canonical_json, digest_bytes
 
 MANIFEST_FORMAT = 1
 
@@ -51,23 +52,6 @@ def _check_digest(d: str, what: str) -> str:
     if len(d) != 64 or any(c not in "0123456789abcdef" for c in d):
         raise StoreError(f"{what}: '{d}' is not a 64-hex-digit BLAKE3 digest")
     return d
-
-
-@dataclass
-class VerifyReport:
-    checked: int = 0
-    missing: list[str] = None  # type: ignore[assignment]
-    corrupt: list[str] = None  # type: ignore[assignment]
-    changed_raw: list[str] = None  # type: ignore[assignment]
-
-    def __post_init__(self) -> None:
-        self.missing = self.missing or []
-        self.corrupt = self.corrupt or []
-        self.changed_raw = self.changed_raw or []
-
-    @property
-    def ok(self) -> bool:
-        return not (self.missing or self.corrupt or self.changed_raw)
 
 
 class Store:
@@ -92,11 +76,6 @@ class Store:
         self.backend.create(_okey(d), data)
         return d
 
-    def put_file(self, path: str | os.PathLike) -> tuple[str, int]:
-        d, size = digest_file(path)
-        self.backend.create_from_file(_okey(d), str(path))
-        return d, size
-
     def has_object(self, digest: str) -> bool:
         """True when the bytes are in ``objects/`` (not only an external raw file)."""
         return self.backend.exists(_okey(digest))
@@ -104,7 +83,7 @@ class Store:
     def has_blob(self, digest: str, size: int | None = None) -> bool:
         s = self.backend.size(_okey(digest))
         if s is None:
-            x = self._external(digest)
+            x = self.external(digest)
             if x is None:
                 return False
             try:
@@ -120,7 +99,7 @@ class Store:
             return self.backend.read(key)
         except FileNotFoundError:
             pass
-        x = self._external(digest)
+        x = self.external(digest)
         if x is None:
             raise StoreError(f"blob {digest[:12]} is missing from the store at {self.url}")
         try:
@@ -134,7 +113,7 @@ class Store:
         p = self.backend.local_path(_okey(digest))
         if p and os.path.exists(p):
             return p
-        x = self._external(digest)
+        x = self.external(digest)
         return x["path"] if x else None
 
     # ------------------------------------------------------------ raw files
@@ -144,19 +123,25 @@ class Store:
         d, size = self.hash_cache.digest(p)
         key = _xkey(d)
         loc = {"path": p, "size": size}
-        cur = self._external(d)
+        cur = self.external(d)
         if cur != loc:
             self.backend.replace(key, canonical_json(loc))
         return d, size
 
-    def _external(self, digest: str) -> dict | None:
+    def external(self, digest: str) -> dict | None:
+        """``{"path", "size"}`` of a registered raw file, or None."""
         try:
             return json.loads(self.backend.read(_xkey(digest)))
         except (FileNotFoundError, OSError):
             return None
 
     # ------------------------------------------------------------ manifests
-    def put_manifest(self, manifest: dict) -> str:
+    def put_artifact(self, *, schema: str, schema_version: int, attrs: dict, members: dict,
+                     provenance: dict, qa: dict | None = None) -> str:
+        """Write an artifact's manifest (its members' blobs must be stored already, or be
+        registered raw files); return its id, the manifest's digest."""
+        manifest = build_manifest(schema=schema, schema_version=schema_version, attrs=attrs,
+                                  members=members, provenance=provenance, qa=qa)
         return self.put_blob(canonical_json(manifest))
 
     def get_manifest(self, artifact_id: str) -> dict:
@@ -252,95 +237,17 @@ class Store:
                 raise StoreError(f"'{ref_or_id}' is ambiguous: {len(hits)} objects start with it")
         raise StoreError(f"no ref or artifact named '{ref_or_id}' in the store at {self.url}")
 
-    # ------------------------------------------------------------ maintenance
-    def verify(self, sample: int | None = None, seed: int = 0) -> VerifyReport:
-        """Re-hash blobs (all, or a seeded sample of ``sample``), check that every
-        action entry's artifact has all its members, and that referenced raw files are
-        unchanged.  The CLI's ``verify --repair`` deletes corrupt blobs so that the next
-        run recomputes what needed them."""
-        rep = VerifyReport()
-        keys = sorted(self.backend.list("objects"))
-        if sample is not None and sample < len(keys):
-            rng = np.random.default_rng(seed)
-            keys = [keys[i] for i in sorted(rng.choice(len(keys), size=sample, replace=False))]
-        for k in keys:
-            d = k.split("/", 1)[1].replace("/", "")
-            rep.checked += 1
-            try:
-                data = self.backend.read(k)
-            except FileNotFoundError:
-                rep.missing.append(d)
-                continue
-            if digest_bytes(data) != d:
-                rep.corrupt.append(d)
-        for _key, aid in self.actions():
-            try:
-                m = self.get_manifest(aid)
-            except StoreError:
-                rep.missing.append(aid)
-                continue
-            for name, e in m["members"].items():
-                if not self.has_blob(e["digest"]):
-                    rep.missing.append(e["digest"])
-                elif e.get("external"):
-                    x = self._external(e["digest"])
-                    if x and self.hash_cache.lookup(x["path"]) != e["digest"]:
-                        rep.changed_raw.append(x["path"])
-        rep.missing = sorted(set(rep.missing))
-        rep.changed_raw = sorted(set(rep.changed_raw))
-        return rep
+    # ------------------------------------------------------------ maintenance (verify, gc)
+    def objects(self) -> Iterator[tuple[str, str]]:
+        """``(digest, backend key)`` of every object (blob or manifest) in ``objects/``."""
+        for k in self.backend.list("objects"):
+            yield k.split("/", 1)[1].replace("/", ""), k
 
     def delete_blob(self, digest: str) -> None:
         self.backend.delete(_okey(digest))
 
-    def _mark(self, roots) -> set[str]:
-        """Digests reachable from artifact ids ``roots``: the manifests, their members, and
-        what produced them (provenance inputs and chunk artifacts, so reruns stay cache hits)."""
-        live: set[str] = set()
-        stack = list(roots)
-        while stack:
-            aid = stack.pop()
-            if aid in live:
-                continue
-            live.add(aid)
-            try:
-                m = self.get_manifest(aid)
-            except StoreError:
-                continue
-            for e in m["members"].values():
-                live.add(e["digest"])
-            stack.extend(m.get("provenance", {}).get("inputs", {}).values())
-            stack.extend(m.get("provenance", {}).get("chunks", []))
-        return live
-
-    def gc(self, dry_run: bool = True) -> dict:
-        """Mark from refs (and their action entries), sweep the rest.
-
-        Action entries whose artifact is not reachable from a ref are dropped too, so
-        that ``gc`` really frees what no name points at.
-        """
-        live = self._mark(self.refs().values())
-        dead_objects, freed = [], 0
-        for k in self.backend.list("objects"):
-            d = k.split("/", 1)[1].replace("/", "")
-            if d not in live:
-                dead_objects.append(d)
-                freed += self.backend.size(k) or 0
-        dead_actions = [key for key, aid in self.actions() if aid not in live]
-        temps = list(self.backend.list_temp()) if isinstance(self.backend, LocalBackend) else []
-        if not dry_run:
-            for key in dead_actions:
-                self.backend.delete(_akey(key))
-            for d in dead_objects:
-                self.delete_blob(d)
-            for t in temps:
-                try:
-                    os.chmod(t, 0o644)
-                    t.unlink()
-                except FileNotFoundError:
-                    pass
-        return {"objects": len(dead_objects), "bytes": freed, "actions": len(dead_actions),
-                "temp_files": len(temps), "dry_run": dry_run}
+    def delete_action(self, key: str) -> None:
+        self.backend.delete(_akey(key))
 
 
 def _safe_ref(name: str) -> str:

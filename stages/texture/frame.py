@@ -57,17 +57,17 @@ def geometry_grid(cfg: "Config") -> int:
     return min(AUTO_GEOMETRY_MAX, R // 2)
 
 
-def texel_maps(uvs, face_uvs, cfg: "Config", store=None) -> tuple[TexelMap, TexelMap]:
+def texel_maps(uvs, face_uvs, cfg: "Config", memo=None) -> tuple[TexelMap, TexelMap]:
     """The full-resolution map and the geometry-grid map (memoised per layout in the
-    process and, given the ``store``, content-addressed there)."""
+    process and, given ``memo``, the stage's ``inputs.memo``, shared through it)."""
     R = cfg.resolution
     G = geometry_grid(cfg)
-    tm = get_texel_map(uvs, face_uvs, R, cfg.gutter, store=store)
+    tm = get_texel_map(uvs, face_uvs, R, cfg.gutter, memo=memo)
     if G == R:
         return tm, tm
     # enough coarse gutter to cover the fine gutter plus the bilinear footprint
     g_gut = int(math.ceil(cfg.gutter * G / R)) + 2
-    return tm, get_texel_map(uvs, face_uvs, G, g_gut, store=store)
+    return tm, get_texel_map(uvs, face_uvs, G, g_gut, memo=memo)
 
 
 class Layout:
@@ -285,10 +285,10 @@ class _LowBand:
     samples: np.ndarray  # (V, G, G, 3) float32 each view's level sample (V, 1, 1, 3 unused)
 
 
-def texture_frame(mesh: FrameMesh, views: FrameViews, cfg: "Config", store=None) -> FrameTexture:
+def texture_frame(mesh: FrameMesh, views: FrameViews, cfg: "Config", memo=None) -> FrameTexture:
     """Texture one frame from its mesh and its images (``views``, from :func:`frame_views`,
     reading already; closed here).  The steps, each timed into ``FrameTexture.timings``:
-    the texel maps (``store``: where they are kept), positions and normals on the geometry
+    the texel maps (``memo``: the stage's ``inputs.memo``), positions and normals on the geometry
     grid, a weight and pixel position per view and grid texel (visibility), the best views
     per texel, the low band (as each view's images arrive), then every full-resolution
     texel in one compose pass (sampling)."""
@@ -298,7 +298,7 @@ def texture_frame(mesh: FrameMesh, views: FrameViews, cfg: "Config", store=None)
     timings = {"visibility": 0.0, "decode": 0.0, "sampling": 0.0, "blending": 0.0}
     try:
         t0 = time.perf_counter()
-        tm, gm = texel_maps(mesh.uvs, mesh.face_uvs, cfg, store)
+        tm, gm = texel_maps(mesh.uvs, mesh.face_uvs, cfg, memo)
         lay = layout_for(tm, gm)
         timings["texel_map"] = time.perf_counter() - t0
 

@@ -12,7 +12,6 @@ import numpy as np
 from capture_pipeline.engine import progress
 from capture_pipeline.engine.stage import Result
 from capture_pipeline.errors import ConfigError, InputError
-from capture_pipeline.geometry.texel_map import stored_digest
 from capture_pipeline.schemas.mesh_sequence import MeshSequence
 from capture_pipeline.schemas.rig import RigCamera, parse_rig
 from stages.texture.encode import downsample, encode_exr, grid_stats, preview_png, preview_png_full, stats_rgb
@@ -88,7 +87,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     stats, doms = [], []
     fsum = fsq = None
     timings = []
-    store = getattr(inputs["meshes"], "store", None)
+    memo = inputs.memo
 
     def start(f: int) -> FrameViews:
         avail = [c for c in cams if reader.available(c.id, f)]
@@ -105,8 +104,8 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     encoder = ThreadPoolExecutor(max_workers=1)
     try:
         t0 = time.perf_counter()
-        tm, gm = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
-        res.timing("texel_map", time.perf_counter() - t0)  # build, or read from the store
+        tm, gm = texel_maps(ms.uvs, ms.face_uvs, cfg, memo)
+        res.timing("texel_map", time.perf_counter() - t0)  # build, or read from the memo
         P = min(cfg.preview_size, cfg.resolution)
         lay = layout_for(tm, gm)
         island = island_mask(tm, P, layout=lay) if cfg.write_preview else None
@@ -119,7 +118,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             pending = None
             avail = views.cams
             ft = texture_frame(FrameMesh(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs), views, cfg,
-                               store)
+                               memo)
             t0 = time.perf_counter()
             exr = encoder.submit(encode_exr, ft.planes) if cfg.write_exr else None
             png = small_p = None
@@ -171,11 +170,10 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
     res = Result(schema="texture")
     first, last = frame_range(inputs, cfg)
     qa = min(max(cfg.qa_frame, first), last - 1)
-    store = getattr(inputs["meshes"], "store", None)
-    tm, gm = texel_maps(ms.uvs, ms.face_uvs, cfg, store)
-    stored = stored_digest(store, tm.digest)
+    tm, gm = texel_maps(ms.uvs, ms.face_uvs, cfg, inputs.memo)
+    stored = inputs.memo.lookup(tm.digest)
     if stored is not None:  # keep the shared texel map alive (GC) and visible in provenance
-        res.ref("texel_map.npz", *stored)
+        res.memo("texel_map.npz", stored)
     gt_dir = inputs.get("gt_textures")
     report(res, gather(chunks, qa, want_exr=gt_dir is not None), qa, tm, layout_for(tm, gm), gt_dir)
     return res

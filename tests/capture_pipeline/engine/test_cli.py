@@ -26,7 +26,7 @@ def cli(*args, env_extra=None, check=None):
 
 
 def _one_error_line(p) -> str:
-    lines = [l for l in p.stderr.strip().splitlines() if l.strip()]
+    lines = [ln for ln in p.stderr.strip().splitlines() if ln.strip()]
     assert len(lines) == 1, p.stderr
     assert lines[0].startswith("error: ")
     return lines[0]
@@ -98,7 +98,7 @@ def test_status_show_checkout_verify_gc(finished, tmp_path):
 def test_rerun_of_finished_workspace_is_all_cache_hits(finished):
     p = cli("run", "-w", finished, check=0)
     assert "(4 cached)" in p.stdout
-    events = [json.loads(l) for l in (finished / "logs" / "events.jsonl").read_text().splitlines()]
+    events = [json.loads(ln) for ln in (finished / "logs" / "events.jsonl").read_text().splitlines()]
     last_run = events[-1]["run"]
     kinds = {e["event"] for e in events if e["run"] == last_run}
     assert "cache_miss" not in kinds and "cache_hit" in kinds

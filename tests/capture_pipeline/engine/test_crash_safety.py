@@ -13,12 +13,15 @@ import time
 import numpy as np
 import pytest
 
+from capture_pipeline.store import verify
 from tests.conftest import ROOT, toy_workspace
+
 
 def _ws(tmp, name):
     # 12 chunks of 10 frames, 200k floats a frame (8 MB a chunk): writes take real time
     d = toy_workspace(tmp / name, n_frames=120, chunk=10)
-    t = (d / "workspace.toml").read_text().replace("chunk_frames = 10", "chunk_frames = 10\nsize = 200000\nsleep = 0.02")
+    t = (d / "workspace.toml").read_text().replace("chunk_frames = 10",
+                                                    "chunk_frames = 10\nsize = 200000\nsleep = 0.02")
     (d / "workspace.toml").write_text(t)
     return d
 
@@ -60,7 +63,7 @@ def test_twenty_sigkills_then_rerun_equals_uninterrupted(tmp_path):
         assert p.returncode == 0, p.stderr
         ids, st = _final_ids(d)
         assert ids == ref_ids, f"trial {i}"
-        rep = st.verify()
+        rep = verify(st)
         assert rep.ok, (i, rep)
     assert kills >= 15, "the toy run was too short to be killed mid-way"
 
@@ -77,7 +80,7 @@ def test_two_concurrent_runs_cooperate(tmp_path):
     ob, eb = b.communicate(timeout=300)
     assert a.returncode == 0 and b.returncode == 0, ea + eb
     ids, st = _final_ids(d)
-    assert ids == ref_ids and st.verify().ok
+    assert ids == ref_ids and verify(st).ok
     # each chunk computed once: the second run waited on the lock and found the first's result
-    ev = [json.loads(l) for l in (d / "logs" / "events.jsonl").read_text().splitlines()]
+    ev = [json.loads(ln) for ln in (d / "logs" / "events.jsonl").read_text().splitlines()]
     assert len([e for e in ev if e["event"] == "stage_end" and e["node"] == "subject/s1/toy_frames"]) <= 2

@@ -7,9 +7,11 @@ import time
 import pytest
 
 from capture_pipeline.engine import workspace as wsmod
-from capture_pipeline.errors import ConfigError
 from capture_pipeline.engine.executors import DaskExecutor, make_executor
-from capture_pipeline.engine.runner import Node, Runner
+from capture_pipeline.engine.plan import Node
+from capture_pipeline.engine.runner import Runner
+from capture_pipeline.errors import ConfigError
+from capture_pipeline.store import verify
 from tests.conftest import toy_workspace
 
 REFS = ["rig/r1/toy_rig", "subject/s1/toy_frames", "subject/s1/toy_source", "subject/s1/toy_sum"]
@@ -27,7 +29,8 @@ def test_runs_in_topological_order_and_reruns_are_cache_hits(toy, tmp_path):
     r, ids = _run(d)
     assert sorted(ids) == REFS
     order = [e["node"] for e in r.events.events if e["event"] == "stage_end"]
-    assert order.index("subject/s1/toy_source") < order.index("subject/s1/toy_frames") < order.index("subject/s1/toy_sum")
+    assert (order.index("subject/s1/toy_source") < order.index("subject/s1/toy_frames")
+            < order.index("subject/s1/toy_sum"))
     frames = r.store.view(ids["subject/s1/toy_frames"])
     assert [m for m in frames.members() if m.startswith("frames/")] == [f"frames/{a:06d}" for a in (0, 30, 60, 90)]
     r2, ids2 = _run(d)
@@ -110,13 +113,14 @@ def test_every_executor_gives_identical_artifacts(toy, tmp_path, name):
     finally:
         ex.close()
     assert ids == ref_ids
-    assert r.store.verify().ok
+    assert verify(r.store).ok
 
 
 def test_workspace_errors_name_file_and_key(tmp_path):
     p = tmp_path / "workspace.toml"
     p.write_text("[workspace]\nexecutor = 'threads'\n")
-    with pytest.raises(ConfigError, match=r"workspace.toml \[workspace\].executor: expected one of serial, process, dask, found 'threads'"):
+    with pytest.raises(ConfigError, match=r"workspace.toml \[workspace\].executor: expected one of serial,"
+                                          r" process, dask, found 'threads'"):
         wsmod.load(tmp_path)
     p.write_text("[subjects.s1]\ncapture = 'nowhere'\n")
     with pytest.raises(ConfigError, match=r"\[subjects.s1\].capture: path '.*nowhere' does not exist"):

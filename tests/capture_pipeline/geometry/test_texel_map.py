@@ -118,20 +118,22 @@ def test_open_memory_maps_the_serialised_map(tmp_path):
 
 
 def test_store_cache_builds_once(tmp_path, monkeypatch):
-    """With a store, a map is built once, stored content-addressed, and read back (not
-    rebuilt) by a fresh process memo."""
+    """With a stage's memo (the runner's, over a store), a map is built once, stored
+    content-addressed, and read back (not rebuilt) by a fresh process memo."""
     import capture_pipeline.geometry.texel_map as tmod
+    from capture_pipeline.engine.memo import StoreMemo
     from capture_pipeline.store import Store
 
     uvs, fu = _layout()
     st = Store(str(tmp_path / "store"))
     tmod._MEMO.clear()
-    a = get_texel_map(uvs, fu, 48, 2, store=st)
+    a = get_texel_map(uvs, fu, 48, 2, memo=StoreMemo(st))
     tmod._MEMO.clear()
     monkeypatch.setattr(tmod, "build_texel_map", lambda *a, **k: pytest.fail("rebuilt"))
-    b = get_texel_map(uvs, fu, 48, 2, store=st)
+    b = get_texel_map(uvs, fu, 48, 2, memo=StoreMemo(st))
     assert np.array_equal(a.texel, b.texel) and np.array_equal(a.bary, b.bary)
-    assert tmod.stored_digest(st, a.digest) is not None
+    m = StoreMemo(st).lookup(a.digest)
+    assert m is not None and m.bytes() == a.to_bytes()
     tmod._MEMO.clear()
 
 
@@ -149,13 +151,14 @@ def test_memoised_map_is_still_written_to_a_new_store(tmp_path):
     """A map already built in this process (memo) for one store is written to a second
     store on first use there: what a texture artifact references must not depend on which
     stages the process ran before (found by a fresh-clone CI run)."""
+    from capture_pipeline.engine.memo import StoreMemo
+    from capture_pipeline.geometry.texel_map import get_texel_map, layout_digest
     from capture_pipeline.store import Store
-    from capture_pipeline.geometry.texel_map import get_texel_map, layout_digest, stored_digest
 
     uvs = np.array([[0.1, 0.1], [0.9, 0.1], [0.1, 0.9]], np.float32)
     fuv = np.array([[0, 1, 2]])
-    a, b = Store(str(tmp_path / "a")), Store(str(tmp_path / "b"))
-    tm = get_texel_map(uvs, fuv, 64, 2, store=a)
-    assert get_texel_map(uvs, fuv, 64, 2, store=b) is tm  # the memo answered
+    a, b = StoreMemo(Store(str(tmp_path / "a"))), StoreMemo(Store(str(tmp_path / "b")))
+    tm = get_texel_map(uvs, fuv, 64, 2, memo=a)
+    assert get_texel_map(uvs, fuv, 64, 2, memo=b) is tm  # the memo answered
     key = layout_digest(uvs, fuv, 64, 2)
-    assert stored_digest(b, key) == stored_digest(a, key) is not None
+    assert b.lookup(key) is not None and b.lookup(key).digest == a.lookup(key).digest

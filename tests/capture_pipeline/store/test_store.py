@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from capture_pipeline.engine.artifacts import hash_raw, write_result
-from capture_pipeline.errors import StoreError
-from capture_pipeline.store.hashing import canonical_json, digest_bytes
 from capture_pipeline.engine.stage import Result
-from capture_pipeline.store import FsspecBackend, Store
+from capture_pipeline.errors import StoreError
+from capture_pipeline.store import FsspecBackend, Store, gc, verify
+from capture_pipeline.store.hashing import canonical_json, digest_bytes
 
 
 def _result() -> Result:
@@ -77,7 +77,7 @@ def test_verify_finds_corrupt_and_missing(tmp_path):
     st = Store(str(tmp_path / "s"))
     aid = write_result(st, _result(), {"stage": "demo"})
     st.record_action("a" * 64, aid)
-    assert st.verify().ok
+    assert verify(st).ok
     m = st.get_manifest(aid)
     bad = m["members"]["note.txt"]["digest"]
     p = tmp_path / "s" / "objects" / bad[:2] / bad[2:]
@@ -85,7 +85,7 @@ def test_verify_finds_corrupt_and_missing(tmp_path):
     p.write_bytes(b"HELLO")  # same size, other bytes
     gone = m["members"]["meta.json"]["digest"]
     st.delete_blob(gone)
-    rep = st.verify()
+    rep = verify(st)
     assert rep.corrupt == [bad]
     assert gone in rep.missing
 
@@ -97,9 +97,9 @@ def test_gc_marks_from_refs(tmp_path):
     r2.file("y.bin", b"unreferenced bytes")
     drop = write_result(st, r2, {"stage": "demo"})
     st.set_ref("subject/s/demo", keep)
-    dry = st.gc(dry_run=True)
-    assert dry["objects"] == 2 and st.has_blob(drop)  # manifest + y.bin, nothing deleted
-    st.gc(dry_run=False)
+    dry = gc(st, dry_run=True)
+    assert dry.objects == 2 and st.has_blob(drop)  # manifest + y.bin, nothing deleted
+    gc(st, dry_run=False)
     assert not st.has_blob(drop) and st.intact(keep)
 
 
@@ -144,5 +144,5 @@ def test_fsspec_memory_backend_round_trip_and_create_only():
     d = st.get_manifest(aid)["members"]["note.txt"]["digest"]
     assert be.create(f"objects/{d[:2]}/{d[2:]}", b"other") is False  # create-only
     assert st.view(aid).bytes("note.txt") == b"hello"
-    assert st.verify().ok
+    assert verify(st).ok
     assert sorted(st.refs()) == ["rig/r/demo"]
