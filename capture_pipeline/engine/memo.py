@@ -1,9 +1,10 @@
-"""The memos the runner hands stages (``Inputs.memo``, see :class:`~capture_pipeline.engine.stage.Memo`).
+"""The memo the runner hands stages (``Inputs.memo``, see :class:`~capture_pipeline.engine.stage.Memo`).
 
 :class:`StoreMemo` keeps memoised bytes in the store as memo artifacts
 (:mod:`capture_pipeline.store.memo`): a per-key lock (local stores) makes concurrent
 tasks build each key once, and each instance (one per task) remembers what it has looked
-up.  :class:`LocalMemo` keeps them in memory, for stages called outside the runner.
+up.  (Inputs built by hand get ``stage.LocalMemo``, which keeps them in memory: the stage
+contract itself imports nothing from the store.)
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from typing import Callable
 
 from capture_pipeline.engine.stage import Memoised
 from capture_pipeline.store import Store
-from capture_pipeline.store.hashing import digest_bytes
 from capture_pipeline.store.memo import MemoRecord, lookup_memo, memo_action_key, put_memo
 
 
@@ -49,22 +49,4 @@ class StoreMemo:
                 rec = put_memo(self._store, key, build(), schema=schema, name=name, attrs=attrs,
                                media_type=media_type)
         m = self._seen[key] = self._view(rec)
-        return m
-
-
-class LocalMemo:
-    """Memoised bytes kept in this object (implements ``stage.Memo``)."""
-
-    def __init__(self) -> None:
-        self._held: dict[str, Memoised] = {}
-
-    def lookup(self, key: str) -> Memoised | None:
-        return self._held.get(key)
-
-    def get(self, key: str, build: Callable[[], bytes], *, schema: str, name: str,
-            attrs: dict | None = None, media_type: str = "") -> Memoised:
-        m = self._held.get(key)
-        if m is None:
-            data = build()
-            m = self._held[key] = Memoised(key, digest_bytes(data), len(data), None, lambda: data)
         return m

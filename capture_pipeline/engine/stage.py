@@ -26,6 +26,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any, Callable, Literal, Protocol
 
+import blake3
 import numpy as np
 
 from capture_pipeline.errors import ConfigError
@@ -241,6 +242,26 @@ class Memo(Protocol):
     def lookup(self, key: str) -> Memoised | None: ...
 
 
+class LocalMemo:
+    """Memoised bytes kept in this object (implements :class:`Memo`): the memo of Inputs
+    built by hand, outside the runner (whose memo keeps them in the store)."""
+
+    def __init__(self) -> None:
+        self._held: dict[str, Memoised] = {}
+
+    def lookup(self, key: str) -> Memoised | None:
+        return self._held.get(key)
+
+    def get(self, key: str, build: Callable[[], bytes], *, schema: str, name: str,
+            attrs: dict | None = None, media_type: str = "") -> Memoised:
+        m = self._held.get(key)
+        if m is None:
+            data = bytes(build())
+            digest = blake3.blake3(data).hexdigest()  # the store's digest (store.hashing)
+            m = self._held[key] = Memoised(key, digest, len(data), None, lambda: data)
+        return m
+
+
 class Inputs(dict):
     """``name -> ArtifactView | RawFolder | None`` for each declared slot, and the
     :class:`Memo` (the runner's; an in-process one for Inputs built by hand)."""
@@ -252,8 +273,6 @@ class Inputs(dict):
     def memo(self) -> Memo:
         m = self.__dict__.get("_memo")
         if m is None:
-            from capture_pipeline.engine.memo import LocalMemo
-
             m = self.__dict__["_memo"] = LocalMemo()
         return m
 

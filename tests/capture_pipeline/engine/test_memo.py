@@ -7,9 +7,9 @@ from __future__ import annotations
 import pytest
 
 from capture_pipeline.engine.artifacts import write_result
-from capture_pipeline.engine.memo import LocalMemo, StoreMemo
+from capture_pipeline.engine.memo import StoreMemo
 from capture_pipeline.engine.runner import open_inputs
-from capture_pipeline.engine.stage import Inputs, Result
+from capture_pipeline.engine.stage import Inputs, LocalMemo, Result
 from capture_pipeline.store import Store, gc, verify
 from capture_pipeline.store.hashing import digest_bytes
 from capture_pipeline.store.memo import lookup_memo
