@@ -355,10 +355,23 @@ def run(inputs, config: Config) -> Result:
 
 
 def build_result(rig: dict, sol: RigSolution, ex: dict, config: Config) -> Result:
+    """The rig artifact: ``rig.json`` and its exports, ``calibration.json``, then the QA
+    (metrics, tables, figures) from the solution ``sol`` and the session's extras ``ex``
+    (session, detections, rejections, cross-validation, uncertainty maps, colour)."""
+    r = Result(schema="rig")
+    used = _members(r, rig, sol, ex, config)
+    rms, unc, cv = _metrics(r, rig, sol, ex, used)
+    _tables(r, sol, ex, used, rms, unc, cv)
+    _figures(r, sol, ex)
+    return r
+
+
+def _members(r: Result, rig: dict, sol: RigSolution, ex: dict, config: Config) -> dict:
+    """attrs, ``rig.json``, its exports and ``calibration.json``; returns the board views
+    used per camera."""
     session, cams = ex["session"], ex["session"]["cameras"]
     spec: BoardSpec = session["board_spec"]
     W, H = session["resolution"]
-    r = Result(schema="rig")
     r.attrs = {"cameras": cams, "resolution": [W, H], "units": "mm", "board": spec.to_json(),
                "n_poses": len(sol.ba.board), "distortion_model": config.distortion_model}
     r.json("rig.json", rig)
@@ -375,8 +388,14 @@ def build_result(rig: dict, sol: RigSolution, ex: dict, config: Config) -> Resul
                "sigma_px": float(np.sqrt(sol.ba.sigma2)),
                "intrinsics_std": {cams[c]: np.sqrt(np.maximum(np.diag(sol.ba.cov_intr[c]), 0)).tolist() for c in sol.ba.K}}
     r.json("calibration.json", details)
+    return used
 
-    # ---- metrics
+
+def _metrics(r: Result, rig: dict, sol: RigSolution, ex: dict, used: dict) -> tuple[list, list, list]:
+    """Reprojection, uncertainty, cross-validation, detection and colour metrics; returns
+    the per-camera RMS, uncertainty and cross-validation difference (None: skipped)."""
+    cams = ex["session"]["cameras"]
+    inl = sol.ba.inlier
     rms = [sol.ba.rms_px[c] for c in range(len(cams))]
     r.metric("rms_px_max", max(rms), threshold=TH.CALIB_RMS_MAX_PX, unit="px",
              label="worst camera reprojection RMS", headline=True)
@@ -410,8 +429,12 @@ def build_result(rig: dict, sol: RigSolution, ex: dict, config: Config) -> Resul
                      label="worst camera pair mean CIEDE2000 after correction", headline=True)
     if colour["missing"]:
         r.metric("colour_missing", len(colour["missing"]), threshold=0, label="cameras without a chart image (identity colour matrix)")
+    return rms, unc, cv
 
-    # ---- tables
+
+def _tables(r: Result, sol: RigSolution, ex: dict, used: dict, rms: list, unc: list, cv: list) -> None:
+    """Per camera, rejected views and (with a chart) colour tables."""
+    cams, colour = ex["session"]["cameras"], ex["colour"]
     rows = []
     for c, cam in enumerate(cams):
         K, d = sol.ba.K[c], sol.ba.dist[c]
@@ -431,7 +454,13 @@ def build_result(rig: dict, sol: RigSolution, ex: dict, config: Config) -> Resul
                             "de_after_max": round(float(np.max(colour["de_after"][cam])), 3)}
                            for cam in colour["after"]], caption="CIEDE2000 to the chart reference, per camera")
 
-    # ---- figures
+
+def _figures(r: Result, sol: RigSolution, ex: dict) -> None:
+    """Residuals, coverage, uncertainty, the rig in 3D, the camera graph and colour patches."""
+    session, cams, colour = ex["session"], ex["session"]["cameras"], ex["colour"]
+    spec: BoardSpec = session["board_spec"]
+    W, H = session["resolution"]
+    inl = sol.ba.inlier
     names, szs = cams, [(W, H)] * len(cams)
     pxc = [sol.ba.obs_px[(sol.ba.obs_cam == c) & inl] for c in range(len(cams))]
     rsc = [sol.ba.residuals[(sol.ba.obs_cam == c) & inl] for c in range(len(cams))]
@@ -457,7 +486,6 @@ def build_result(rig: dict, sol: RigSolution, ex: dict, config: Config) -> Resul
         r.figure("colour_patches", rep.chart_patches(cn, [colour["measured"][c] for c in cn],
                                                      [colour["after"][c] for c in cn], colour["reference"]),
                  caption="chart patches per camera before / after colour correction")
-    return r
 
 
 STAGE = register(Stage(name="calibrate", level="rig", inputs=(Raw("session"),), config=Config,
