@@ -47,7 +47,8 @@ CACHE = ROOT / ".cache" / "bench_texture"
 
 def make_inputs(n_cams: int, image_scale: float, tex_size: int, seed: int = 0) -> Path:
     """Render (once) and write capture/, rig/, meshes/ and gt.npz for a texture_scene."""
-    from capture_pipeline.exchange.images import to_srgb8, write_png
+    from capture_pipeline.exchange.images import write_png
+    from capture_pipeline.imaging.colour import to_srgb8
     from capture_pipeline.exchange.mesh import write_obj
 
     key = f"v1-c{n_cams}-s{image_scale}-t{tex_size}-seed{seed}"
@@ -127,13 +128,13 @@ def _raws(d: Path) -> dict:
 # ---------------------------------------------------------------- (a) peer
 
 def _linear(srgb8: np.ndarray) -> np.ndarray:
-    from capture_pipeline.exchange.images import srgb_decode_lut
+    from capture_pipeline.imaging.colour import decode_lut
 
-    return srgb_decode_lut(8)[srgb8]
+    return decode_lut(8, "srgb")[srgb8]
 
 
 def _gt_metrics(tex: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> dict:
-    from capture_pipeline.imaging.seams import masked_psnr, masked_ssim
+    from capture_pipeline.imaging.metrics import masked_psnr, masked_ssim
 
     return {"psnr_db": round(masked_psnr(tex, gt, mask), 3), "ssim": round(masked_ssim(tex, gt, mask), 4)}
 
@@ -143,8 +144,8 @@ def run_open3d(d: Path, tex_size: int) -> tuple[np.ndarray, dict]:
     import cv2
     import open3d as o3d
 
-    from capture_pipeline.imaging.blend import colour_correct
-    from capture_pipeline.exchange.images import read_image, to_srgb8
+    from capture_pipeline.exchange.images import read_image
+    from capture_pipeline.imaging.colour import colour_correct, to_srgb8
     from capture_pipeline.schemas.rig import parse_rig
 
     rig = parse_rig(json.loads((d / "rig" / "rig.json").read_text()))

@@ -17,7 +17,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from capture_pipeline.exchange.images import import_colour_science
+from capture_pipeline.imaging.colour import import_colour_science
 
 REFERENCE = "ColorChecker24 - After November 2014"
 

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from capture_pipeline.report.figures import plt, png as _png, rig_3d
+from capture_pipeline.imaging.colour import srgb_encode
+from capture_pipeline.report.figures import plt, rig_3d
+from capture_pipeline.report.figures import png as _png
 
 __all__ = ["rig_3d"]  # shared with import_rig; it lives in capture_pipeline.report.figures
 
@@ -112,14 +114,11 @@ def camera_graph(names, centres: np.ndarray, W: np.ndarray, parent: np.ndarray) 
 def chart_patches(names, before: list[np.ndarray], after: list[np.ndarray], reference: np.ndarray) -> bytes:
     """Per camera a row of 24 patches: top half as measured, bottom half corrected;
     first row the reference.  Shown sRGB-encoded, each 'before' row scaled to its white."""
-    def enc(x):
-        x = np.clip(x, 0, 1)
-        return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
     rows = [np.repeat(reference[None], 2, axis=0)]
     for b, a in zip(before, after):
         rows.append(np.stack([b / max(b[18].max(), 1e-6) * reference[18].max(), a]))
-    img = enc(np.concatenate(rows, axis=0))  # (2*(n+1), 24, 3)
+    img = np.concatenate(rows, axis=0)  # (2*(n+1), 24, 3)
+    img = srgb_encode(img, dtype=img.dtype)
     fig, ax = plt.subplots(figsize=(8, 0.3 * len(rows) + 1.2))
     ax.imshow(img, aspect="auto", interpolation="nearest")
     ax.set_yticks(np.arange(len(rows)) * 2 + 0.5, ["reference"] + list(names), fontsize=6)

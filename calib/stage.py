@@ -24,9 +24,10 @@ import numpy as np
 from capture_pipeline import thresholds as TH
 from capture_pipeline.errors import InputError
 from capture_pipeline.exchange import rig as rigio
-from capture_pipeline.exchange.images import decode_image, srgb_decode
+from capture_pipeline.exchange.images import decode_image
 from capture_pipeline.engine.registry import register
 from capture_pipeline.engine.stage import Raw, Result, Stage, field_doc
+from capture_pipeline.imaging.colour import srgb_encode, to_linear
 
 from calib import colour as col
 from calib import report as rep
@@ -133,24 +134,10 @@ def _decode(folder, rel: str, cam: str) -> np.ndarray:
         raise InputError(f"camera {cam}: unreadable image: {exc}") from None
 
 
-def _linear(img: np.ndarray, transfer: str) -> np.ndarray:
-    """Decoded RGB image -> linear float (H, W, 3)."""
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, axis=2)
-    img = img[..., :3]
-    if img.dtype == np.uint8:
-        x = img.astype(np.float32) / 255.0
-    elif img.dtype == np.uint16:
-        x = img.astype(np.float32) / 65535.0
-    else:
-        return img.astype(np.float32)  # EXR: already linear
-    return srgb_decode(x) if transfer == "srgb" else x
-
-
 def _bgr8(lin: np.ndarray) -> np.ndarray:
-    x = np.clip(lin, 0, 1)
-    enc = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-    return np.ascontiguousarray((enc * 255 + 0.5).astype(np.uint8)[..., ::-1])
+    """Linear float32 ``(H, W, 3)`` -> 8-bit sRGB in OpenCV's B, G, R order (rounded half up),
+    for the chart detector."""
+    return np.ascontiguousarray((srgb_encode(lin) * 255 + 0.5).astype(np.uint8)[..., ::-1])
 
 
 # ---------------------------------------------------------------- the stage
@@ -323,7 +310,7 @@ def _colour(folder, session, config, cams):
             out["missing"].append(cam)
             continue
         rel = files[min(files)]
-        lin = _linear(_decode(folder, rel, cam), transfer)
+        lin = to_linear(_decode(folder, rel, cam), transfer)
         quads = col.find_chart(_bgr8(lin))
         if quads is None:
             raise InputError(f"camera {cam}: no ColorChecker found in {folder.location}/{rel}")

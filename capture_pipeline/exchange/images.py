@@ -5,18 +5,14 @@ at the top, channels in standard RGB(A) order (OpenCV's BGR order is handled her
 never leaks out).  PNG/JPEG hold ``uint8``/``uint16`` values; EXR holds linear float
 values, read back as ``float32``.  EXR files are written (with the OpenEXR bindings, in
 memory) tiled 64x64 with ZIP compression and only the required header attributes (no
-``DateTime``), so equal arrays give equal bytes.
-
-sRGB transfer functions follow IEC 61966-2-1:1999 (the piecewise curve with the linear
-toe below 0.0031308 / 0.04045).
+``DateTime``), so equal arrays give equal bytes.  Codes are turned into linear values by
+:mod:`capture_pipeline.imaging.colour` (transfer functions), not here.
 """
 
 from __future__ import annotations
 
-import functools
 import io
 import os
-import sys
 from pathlib import Path
 
 import cv2
@@ -27,47 +23,6 @@ from capture_pipeline.errors import InputError
 PathLike = str | os.PathLike
 
 _EXTS = (".png", ".jpg", ".jpeg", ".exr")
-
-
-# ---------------------------------------------------------------- sRGB (IEC 61966-2-1)
-
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """Linear values in [0, 1] -> sRGB-encoded values in [0, 1] (float32; clipped)."""
-    x = np.clip(np.asarray(linear, dtype=np.float32), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x,
-                    1.055 * np.power(x, 1.0 / 2.4, dtype=np.float32) - 0.055).astype(np.float32)
-
-
-def srgb_decode(encoded: np.ndarray) -> np.ndarray:
-    """sRGB-encoded values in [0, 1] -> linear values (float32)."""
-    x = np.asarray(encoded, dtype=np.float32)
-    return np.where(x <= 0.04045, x / 12.92,
-                    np.power((np.maximum(x, 0.04045) + 0.055) / 1.055, 2.4,
-                             dtype=np.float32)).astype(np.float32)
-
-
-def srgb_decode_lut(bits: int = 8) -> np.ndarray:
-    """Look-up table code value -> linear float32 for ``bits``-bit sRGB images."""
-    n = 1 << bits
-    return srgb_decode(np.arange(n, dtype=np.float32) / (n - 1))
-
-
-def to_srgb8(linear: np.ndarray) -> np.ndarray:
-    """Linear float image -> 8-bit sRGB (rounded to nearest)."""
-    return np.rint(srgb_encode(linear) * 255.0).astype(np.uint8)
-
-
-@functools.cache
-def _srgb8_of_16() -> np.ndarray:
-    return to_srgb8(np.arange(65536, dtype=np.float64) / 65535.0)
-
-
-def to_srgb8_fast(linear: np.ndarray) -> np.ndarray:
-    """:func:`to_srgb8` through a table of the 65536 16-bit linear levels (4x faster, for
-    previews): a value within half a 16-bit step of a code boundary may round to the
-    neighbouring code (about 0.4% of uniformly random values, never more than 1 off)."""
-    q = np.rint(np.clip(np.asarray(linear, np.float32), 0.0, 1.0) * np.float32(65535.0))
-    return _srgb8_of_16()[q.astype(np.uint16)]
 
 
 # ---------------------------------------------------------------- channel order
@@ -163,8 +118,6 @@ def encode_exr(arr: np.ndarray, pixel_type: str = "half") -> bytes:
 
 
 def _cpus() -> int:
-    import os  # noqa: PLC0415
-
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
@@ -177,7 +130,7 @@ def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half"
     level) ZIP-compressed EXR (as :func:`encode_exr`; planes avoid an interleaved copy).
     Tiles are compressed on ``threads`` threads (default: the CPUs this process may use);
     the bytes do not depend on it."""
-    import OpenEXR  # noqa: PLC0415
+    import OpenEXR
 
     if pixel_type not in ("half", "float"):
         raise ValueError(f"write_exr: pixel_type must be 'half' or 'float', got {pixel_type!r}")
@@ -187,7 +140,7 @@ def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half"
     if pixel_type == "half" and planes.dtype == np.float16:
         chans = {name: np.ascontiguousarray(planes[i]) for i, name in enumerate(names)}
     elif pixel_type == "half":  # numpy's astype bits, compiled (capture_pipeline.imaging.half)
-        from capture_pipeline.imaging.half import to_half  # noqa: PLC0415
+        from capture_pipeline.imaging.half import to_half
 
         chans = {name: to_half(planes[i]) for i, name in enumerate(names)}
     else:
@@ -216,7 +169,7 @@ def write_exr(path: PathLike | None, arr: np.ndarray, pixel_type: str = "half") 
 def decode_exr(data: bytes, name: str = "<bytes>") -> np.ndarray:
     """EXR bytes -> ``(H, W, C)`` float32: ``R G B (A)`` in that order when present, a
     single channel as is, else all channels in name order.  ``name`` is for errors."""
-    import OpenEXR  # noqa: PLC0415
+    import OpenEXR
 
     try:
         f = OpenEXR.File(io.BytesIO(data), separate_channels=True)
@@ -245,29 +198,6 @@ def read_exr(path: PathLike) -> np.ndarray:
     return decode_exr(data, str(p))
 
 
-def import_colour_science():
-    """``import colour`` (colour-science) without its optional OpenImageIO backend.
-
-    colour-science imports OpenImageIO at import time when it is installed (for its own
-    image I/O, which this project does not use); OpenImageIO is a nanobind module whose
-    module-level objects can outlive it at interpreter shutdown, printing "nanobind:
-    leaked N instances/types/functions" after an otherwise clean run.  Hiding it while
-    colour is first imported keeps it out of the process.  Use ``colour =
-    import_colour_science()`` wherever ``import colour`` would be written.
-    """
-    if "colour" in sys.modules:
-        return sys.modules["colour"]
-    hide = "OpenImageIO" not in sys.modules
-    if hide:
-        sys.modules["OpenImageIO"] = None  # makes `import OpenImageIO` raise ImportError
-    try:
-        import colour  # noqa: PLC0415
-    finally:
-        if hide and sys.modules.get("OpenImageIO", 0) is None:
-            del sys.modules["OpenImageIO"]
-    return colour
-
-
 # ---------------------------------------------------------------- generic
 
 def decode_image(data: bytes, ext: str, name: str = "<bytes>", bgr: bool = False,
@@ -288,7 +218,7 @@ def decode_image(data: bytes, ext: str, name: str = "<bytes>", bgr: bool = False
         img = _to_cv(img) if bgr and img.ndim == 3 and img.shape[2] in (3, 4) else img
         return _into(img, out)
     if ext == ".png" and data[:8] == b"\x89PNG\r\n\x1a\n":
-        from capture_pipeline.exchange.png import decode_png  # noqa: PLC0415
+        from capture_pipeline.exchange.png import decode_png
 
         img = decode_png(data, name, bgr=bgr, out=out)
         if img is not None:
@@ -316,15 +246,3 @@ def read_image(path: PathLike) -> np.ndarray:
     except OSError as e:
         raise InputError(f"{p}: cannot read image ({e.strerror})") from None
     return decode_image(data, p.suffix, str(p))
-
-
-def write_image(path: PathLike, arr: np.ndarray) -> bytes:
-    """Write by extension: ``.png`` (uint8/uint16), ``.jpg`` (uint8), ``.exr`` (half)."""
-    ext = Path(path).suffix.lower()
-    if ext == ".png":
-        return write_png(path, arr)
-    if ext in (".jpg", ".jpeg"):
-        return write_jpeg(path, arr)
-    if ext == ".exr":
-        return write_exr(path, arr)
-    raise ValueError(f"{path}: unsupported image type {ext!r}")

@@ -7,7 +7,8 @@ pixel on an edge shared by two triangles goes to one of them).
 
 Rasterisation is done without a Python loop over pixels or triangles: each chunk of
 triangles expands to the pixel centres of its bounding boxes (``np.repeat`` + offsets),
-barycentrics are evaluated for all candidates at once, and the inside ones are kept.
+barycentrics (:mod:`capture_pipeline.geometry.triangle`) are evaluated for all candidates
+at once, and the inside ones are kept.
 UV maps resolve overlaps with a scatter-min (``torch.Tensor.scatter_reduce_``, ``amin``)
 of the triangle index; depth buffers are drawn by a compiled loop over the triangles
 (:mod:`capture_pipeline.geometry.zbuffer`) keeping the smaller perspective-correct depth.
@@ -19,6 +20,8 @@ functions); perspective-correct depth by interpolating ``1/z`` in screen space.
 from __future__ import annotations
 
 import numpy as np
+
+from capture_pipeline.geometry.triangle import barycentric, edge_coefficients
 
 #: Candidate pixels evaluated per batch; bounds temporary memory (~40 bytes each).
 _BATCH = 1 << 22
@@ -67,32 +70,10 @@ def _candidates(coef: np.ndarray, tri_xy: np.ndarray, width: int, height: int):
         start = stop
 
 
-def _edge_coefficients(tri_xy: np.ndarray) -> np.ndarray:
-    """Per-triangle ``(F, 6)`` coefficients so that ``l0 = c0*dx + c1*dy``,
-    ``l1 = c2*dx + c3*dy`` with ``(dx, dy) = p - (c4, c5)`` (the third corner).
-    Degenerate triangles get NaN coefficients (nothing is inside them)."""
-    a, b, c = tri_xy[:, 0], tri_xy[:, 1], tri_xy[:, 2]
-    det = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.where(np.abs(det) > 1e-12, 1.0 / det, np.nan)
-    return np.stack([(b[:, 1] - c[:, 1]) * inv, (c[:, 0] - b[:, 0]) * inv,
-                     (c[:, 1] - a[:, 1]) * inv, (a[:, 0] - c[:, 0]) * inv,
-                     c[:, 0], c[:, 1]], axis=1)
-
-
-def _barycentric(coef: np.ndarray, tid: np.ndarray, px: np.ndarray, py: np.ndarray):
-    """Barycentric weights ``(l0, l1, l2)`` of pixel centres in their triangles."""
-    k = coef[tid]
-    dx = px - k[:, 4]
-    dy = py - k[:, 5]
-    l0 = k[:, 0] * dx
-    l0 += k[:, 1] * dy
-    l1 = k[:, 2] * dx
-    l1 += k[:, 3] * dy
-    l2 = 1.0 - l0 - l1
+def _inside(l0: np.ndarray, l1: np.ndarray, l2: np.ndarray) -> np.ndarray:
+    """Closed-interior test of barycentric weights (``-_EDGE_EPS`` tolerance; NaN: out)."""
     with np.errstate(invalid="ignore"):
-        inside = (l0 >= -_EDGE_EPS) & (l1 >= -_EDGE_EPS) & (l2 >= -_EDGE_EPS)
-    return l0, l1, l2, inside
+        return (l0 >= -_EDGE_EPS) & (l1 >= -_EDGE_EPS) & (l2 >= -_EDGE_EPS)
 
 
 def _check(xy: np.ndarray, faces: np.ndarray, width: int, height: int, what: str) -> None:
@@ -121,14 +102,15 @@ def rasterize_ids(xy: np.ndarray, faces: np.ndarray, width: int, height: int
     faces = np.asarray(faces, dtype=np.int64)
     _check(xy, faces, width, height, "rasterize_ids")
     tri_xy = xy[faces]
-    coef = _edge_coefficients(tri_xy)
+    coef = edge_coefficients(tri_xy)
     big = np.iinfo(np.int32).max
     tri = torch.full((height * width,), big, dtype=torch.int32)
     bary = np.zeros((height * width, 2), dtype=np.float32)
     # batches come in increasing triangle order, so the winner (scatter-min of the
     # index) of a pixel is final after the first batch covering it: write its weights then
     for tid, px, py in _candidates(coef, tri_xy, width, height):
-        l0, l1, _, inside = _barycentric(coef, tid, px, py)
+        l0, l1, l2 = barycentric(coef[tid], px, py)
+        inside = _inside(l0, l1, l2)
         flat = (py * width + px)[inside]
         t = tid[inside].astype(np.int32)
         tri.scatter_reduce_(0, torch.from_numpy(flat), torch.from_numpy(t), reduce="amin",
@@ -151,7 +133,7 @@ def depth_buffer(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, width: int, h
     NaN pixel) are dropped.  Returns ``(H, W) float32`` depth with ``inf`` where the
     mesh does not cover the pixel centre.  Compiled (:mod:`capture_pipeline.geometry.zbuffer`):
     one pass over the triangles in order, each testing the pixel centres of its bounding
-    box with the edge functions of :func:`_edge_coefficients` and keeping the smaller
+    box with the edge functions of :mod:`capture_pipeline.geometry.triangle` and keeping the smaller
     perspective-correct depth.
     """
     xy = np.asarray(xy, dtype=np.float64)

@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from capture_pipeline.geometry.raster import rasterize_ids
+from capture_pipeline.geometry.triangle import barycentric_of
 from capture_pipeline.geometry.uv import uv_to_pixel
 
 #: Bump when the map's contents change for the same inputs.
@@ -136,19 +137,6 @@ def layout_digest(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int, gutter
     h.update(np.ascontiguousarray(uvs, dtype=np.float32).tobytes())
     h.update(np.ascontiguousarray(face_uvs, dtype=np.int32).tobytes())
     return h.hexdigest()
-
-
-def barycentric_of(points: np.ndarray, tri_xy: np.ndarray) -> np.ndarray:
-    """Barycentric weights ``(N, 2)`` (first two corners) of ``points (N, 2)`` in
-    triangles ``tri_xy (N, 3, 2)``; points outside give weights outside [0, 1]."""
-    a, b, c = tri_xy[:, 0], tri_xy[:, 1], tri_xy[:, 2]
-    det = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
-    det = np.where(np.abs(det) < 1e-20, 1e-20, det)
-    dx = points[:, 0] - c[:, 0]
-    dy = points[:, 1] - c[:, 1]
-    l0 = ((b[:, 1] - c[:, 1]) * dx + (c[:, 0] - b[:, 0]) * dy) / det
-    l1 = ((c[:, 1] - a[:, 1]) * dx + (a[:, 0] - c[:, 0]) * dy) / det
-    return np.stack([l0, l1], axis=1)
 
 
 def build_texel_map(uvs: np.ndarray, face_uvs: np.ndarray, resolution: int,

@@ -1,9 +1,10 @@
 """Compiled z-buffer (numba) for :func:`capture_pipeline.geometry.raster.depth_buffer`.
 
-``xy (V, 2)`` float64 pixel positions and ``z (V,)`` depths of the vertices, ``faces
+``xy (V, 2)`` float64 pixel positions and ``z (V,)`` depths (mm) of the vertices, ``faces
 (F, 3)``; ``buf (H, W)`` float32 is lowered in place to the nearest perspective-correct
 depth (interpolating 1/z in screen space) of every triangle whose closed interior holds a
-pixel centre (the edge functions of :func:`capture_pipeline.geometry.raster._edge_coefficients`);
+pixel centre (barycentrics: :mod:`capture_pipeline.geometry.triangle`'s ``edge_terms`` and
+``weights``, compiled here, so each pixel's weights are the rasteriser's bit for bit);
 triangles with a corner behind the camera, a NaN corner or no area are skipped.
 Triangles are drawn in order in one thread, so the result is deterministic.
 """
@@ -11,7 +12,13 @@ Triangles are drawn in order in one thread, so the result is deterministic.
 from __future__ import annotations
 
 import numpy as np
+
+from capture_pipeline.geometry import triangle
 from capture_pipeline.jit import njit
+
+_edge_terms = njit(cache=True, inline="always")(triangle.edge_terms)
+_weights = njit(cache=True, inline="always")(triangle.weights)
+_MIN_DET = triangle.MIN_DET
 
 
 @njit(cache=True)
@@ -26,13 +33,11 @@ def zbuffer(xy, z, faces, buf, eps):
         if not (np.isfinite(ax) and np.isfinite(ay) and np.isfinite(bx) and np.isfinite(by)
                 and np.isfinite(cx) and np.isfinite(cy)):
             continue
-        # edge functions as raster._edge_coefficients: l0 = k0 dx + k1 dy, l1 = k2 dx + k3 dy
-        det = (by - cy) * (ax - cx) + (cx - bx) * (ay - cy)
-        if not abs(det) > 1e-12:
+        det, n0, n1, n2, n3 = _edge_terms(ax, ay, bx, by, cx, cy)
+        if not abs(det) > _MIN_DET:
             continue
         inv = 1.0 / det
-        k0, k1 = (by - cy) * inv, (cx - bx) * inv
-        k2, k3 = (cy - ay) * inv, (ax - cx) * inv
+        k0, k1, k2, k3 = n0 * inv, n1 * inv, n2 * inv, n3 * inv
         iz0, iz1, iz2 = 1.0 / z0, 1.0 / z1, 1.0 / z2
         x0 = max(int(np.ceil(min(ax, bx, cx) - eps)), 0)
         x1 = min(int(np.floor(max(ax, bx, cx) + eps)), W - 1)
@@ -41,10 +46,7 @@ def zbuffer(xy, z, faces, buf, eps):
         for py in range(y0, y1 + 1):
             dy = py - cy
             for px in range(x0, x1 + 1):
-                dx = px - cx
-                l0 = k0 * dx + k1 * dy
-                l1 = k2 * dx + k3 * dy
-                l2 = 1.0 - l0 - l1
+                l0, l1, l2 = _weights(k0, k1, k2, k3, px - cx, dy)
                 if l0 >= -eps and l1 >= -eps and l2 >= -eps:
                     d = np.float32(1.0 / (l0 * iz0 + l1 * iz1 + l2 * iz2))
                     if d < buf[py, px]:

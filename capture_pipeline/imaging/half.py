@@ -57,7 +57,7 @@ def _hardware_half() -> bool:
     F16C, any AArch64) instead of a library call the JIT may not find."""
     if platform.machine().lower() in ("aarch64", "arm64"):
         return True
-    import llvmlite.binding as llvm  # noqa: PLC0415
+    import llvmlite.binding as llvm
 
     return "+f16c" in llvm.get_host_cpu_features().flatten()
 

@@ -1,21 +1,24 @@
-"""Texture QA maths: colour steps across UV seams and between neighbouring texels, PSNR.
+"""Texture QA maths: colour steps across UV seams and between neighbouring texels.
 
 A UV *seam* is a mesh edge (a pair of vertex ids) whose two adjacent triangles give it
 different texture coordinates, so the same 3-D points appear twice in the texture.
 :func:`seam_samples` returns, for points along every seam edge, the UV of the point on
-each side, moved half a texel into its own triangle; :func:`seam_step` compares the
-texture at the two UVs.  :func:`interior_step` is the reference: the mean absolute
-difference between horizontally and vertically adjacent texels that both lie inside
-islands.  Textures are ``(R, R, C)`` arrays, row 0 at the top (:mod:`capture_pipeline.geometry.uv`).
+each side, moved a fraction of a texel into its own triangle; :func:`seam_ratio` compares
+the texture at the two UVs with the step between texels next to each other inside the
+islands at the same places.  :func:`interior_step` is the global reference: the mean
+absolute difference between horizontally and vertically adjacent texels that both lie
+inside islands.  Textures are ``(R, R, C)`` arrays, row 0 at the top (:mod:`capture_pipeline.geometry.uv`),
+sampled bilinearly (:mod:`capture_pipeline.imaging.sampling`); steps are in the texture's
+units (linear RGB).  PSNR and SSIM are in :mod:`capture_pipeline.imaging.metrics`.
 """
 
 from __future__ import annotations
 
+import blake3
 import numpy as np
 
-from capture_pipeline.imaging.blend import sample
 from capture_pipeline.geometry.uv import uv_to_pixel
-
+from capture_pipeline.imaging.sampling import sample_plane
 
 _EDGES: dict = {}
 
@@ -24,9 +27,7 @@ def _seam_edges(faces: np.ndarray, face_uvs: np.ndarray, keep: np.ndarray) -> tu
     """The seam edges of a topology (memoised per topology: the QA asks twice per frame):
     per half-edge its face, UV corners (ordered by vertex id) and opposite UV corner, and
     the two half-edges ``e1, e2`` of every 3-D edge whose sides have different UVs."""
-    from capture_pipeline.store.hashing import digest_bytes
-
-    key = digest_bytes(faces.tobytes() + face_uvs.tobytes() + keep.tobytes())
+    key = blake3.blake3(faces.tobytes() + face_uvs.tobytes() + keep.tobytes()).hexdigest()
     if key in _EDGES:
         return _EDGES[key]
     F = len(faces)
@@ -148,45 +149,8 @@ def _owned(u: np.ndarray, f: np.ndarray, owner, face_uvs: np.ndarray) -> np.ndar
     return (own >= 0) & (mine[:, :, None] == theirs[:, None, :]).any(axis=(1, 2))
 
 
-def seam_step(texture: np.ndarray, uv_a: np.ndarray, uv_b: np.ndarray,
-              weight: np.ndarray | None = None) -> float:
-    """Mean absolute colour difference (per channel) between the two sides of the seams.
-
-    ``weight (R, R)`` optional mask/alpha: pairs where either side has weight 0 are skipped."""
-    R = texture.shape[0]
-    img = np.ascontiguousarray(texture, dtype=np.float32)
-    pa, pb = uv_to_pixel(uv_a, R, R).astype(np.float32), uv_to_pixel(uv_b, R, R).astype(np.float32)
-    ca, cb = sample(img, pa), sample(img, pb)
-    d = np.abs(ca - cb).reshape(len(pa), -1).mean(axis=1)
-    if weight is not None:
-        w = np.ascontiguousarray(weight, dtype=np.float32)
-        ok = (sample(w, pa) > 0.999) & (sample(w, pb) > 0.999)
-        d = d[ok.reshape(-1)]
-    return float(d.mean()) if d.size else float("nan")
-
-
 #: Texels per strip in :func:`interior_step` (bounds its temporaries).
 _STRIP_TEXELS = 1 << 22
-
-
-def _sample(plane: np.ndarray, px: np.ndarray) -> np.ndarray:
-    """Bilinear samples ``(N,)`` float32 of one plane ``(R, R)`` at ``px (N, 2)``, border
-    replicated: OpenCV's remap for float32 planes; for others (half floats) the four
-    neighbours are gathered and weighted in float32 (no full-plane float32 copy)."""
-    if plane.dtype == np.float32:
-        return sample(np.ascontiguousarray(plane), px).reshape(-1)
-    H, W = plane.shape
-    x0 = np.floor(px[:, 0])
-    y0 = np.floor(px[:, 1])
-    fx = (px[:, 0] - x0).astype(np.float32)
-    fy = (px[:, 1] - y0).astype(np.float32)
-    xa = np.clip(x0, 0, W - 1).astype(np.int64)
-    xb = np.clip(x0 + 1, 0, W - 1).astype(np.int64)
-    ya = np.clip(y0, 0, H - 1).astype(np.int64)
-    yb = np.clip(y0 + 1, 0, H - 1).astype(np.int64)
-    v = lambda y, x: plane[y, x].astype(np.float32)  # noqa: E731
-    return ((v(ya, xa) * (1 - fx) + v(ya, xb) * fx) * (1 - fy)
-            + (v(yb, xa) * (1 - fx) + v(yb, xb) * fx) * fy)
 
 
 def interior_step(texture: np.ndarray, inside: np.ndarray, channels_first: bool = False,
@@ -217,61 +181,6 @@ def interior_step(texture: np.ndarray, inside: np.ndarray, channels_first: bool 
         total += float(dh[mh].sum(dtype=np.float64)) + float(dv[mv].sum(dtype=np.float64))
         count += int(mh.sum()) + int(mv.sum())
     return total / count if count else float("nan")
-
-
-def psnr(a: np.ndarray, b: np.ndarray, peak: float = 1.0) -> float:
-    mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
-    return float("inf") if mse == 0 else 10.0 * np.log10(peak * peak / mse)
-
-
-def masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray, peak: float = 1.0) -> float:
-    """PSNR (dB) of ``(H, W, C)`` images over the texels where ``mask (H, W)`` is True."""
-    a = np.asarray(a, np.float64)
-    b = np.asarray(b, np.float64)
-    mask = np.asarray(mask, bool)
-    if a.shape != b.shape or a.shape[:2] != mask.shape:
-        raise ValueError(f"masked_psnr: shapes {a.shape}, {b.shape} and mask {mask.shape} differ")
-    if not mask.any():
-        raise ValueError("masked_psnr: empty mask")
-    mse = float(np.mean((a[mask] - b[mask]) ** 2))
-    return float("inf") if mse == 0 else 10.0 * np.log10(peak * peak / mse)
-
-
-def ssim_map(a: np.ndarray, b: np.ndarray, data_range: float = 1.0, sigma: float = 1.5
-             ) -> np.ndarray:
-    """Per-texel SSIM ``(H, W)`` (mean over channels) of ``(H, W[, C])`` images.
-
-    Wang, Bovik, Sheikh & Simoncelli, "Image quality assessment: from error visibility to
-    structural similarity", IEEE TIP 2004: Gaussian window sigma 1.5 (11 taps),
-    ``C1 = (0.01 L)^2``, ``C2 = (0.03 L)^2``.
-    """
-    import cv2
-
-    a = np.asarray(a, np.float64)
-    b = np.asarray(b, np.float64)
-    if a.shape != b.shape or a.ndim not in (2, 3):
-        raise ValueError(f"ssim_map: expected two (H, W[, C]) images of one shape, got {a.shape}, {b.shape}")
-
-    def blur(x):
-        return cv2.GaussianBlur(x, (11, 11), sigma, borderType=cv2.BORDER_REFLECT)
-
-    c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
-    ma, mb = blur(a), blur(b)
-    va = blur(a * a) - ma * ma
-    vb = blur(b * b) - mb * mb
-    cov = blur(a * b) - ma * mb
-    s = ((2 * ma * mb + c1) * (2 * cov + c2)) / ((ma * ma + mb * mb + c1) * (va + vb + c2))
-    return s.mean(axis=2) if s.ndim == 3 else s
-
-
-def masked_ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray, data_range: float = 1.0) -> float:
-    """Mean SSIM over the texels where ``mask`` is True (windows centred there; the
-    images should be defined, e.g. gutter-filled, a few texels around the mask)."""
-    mask = np.asarray(mask, bool)
-    s = ssim_map(a, b, data_range)
-    if s.shape != mask.shape or not mask.any():
-        raise ValueError(f"masked_ssim: mask {mask.shape} must be a non-empty (H, W) of the images")
-    return float(s[mask].mean())
 
 
 def seam_ratio(texture: np.ndarray, faces: np.ndarray, face_uvs: np.ndarray, uvs: np.ndarray,
@@ -305,13 +214,13 @@ def seam_ratio(texture: np.ndarray, faces: np.ndarray, face_uvs: np.ndarray, uvs
 
     def at(u):
         px = uv_to_pixel(u, R, R).astype(np.float32)
-        return np.stack([_sample(p, px) for p in planes], axis=1)
+        return np.stack([sample_plane(p, px) for p in planes], axis=1)
 
     ca0, cb0, ca1, cb1 = at(a0), at(b0), at(a1), at(b1)
     ok = np.ones(len(a0), bool)
     if weight is not None:
         for u in (a0, b0, a1, b1):
-            ok &= _sample(weight, uv_to_pixel(u, R, R).astype(np.float32)) > 0.999
+            ok &= sample_plane(weight, uv_to_pixel(u, R, R).astype(np.float32)) > 0.999
     if not ok.any():
         return {"seam": float("nan"), "near": float("nan"), "ratio": float("nan"), "n": 0}
     seam = float(np.abs(ca0 - cb0)[ok].mean())

@@ -9,28 +9,12 @@ so they come from the raw capture folder or, with ``copy_raw``, from the store.
 from __future__ import annotations
 
 import io
-from functools import lru_cache
 
 import numpy as np
 
 from capture_pipeline.errors import InputError
-from capture_pipeline.exchange.images import decode_image, srgb_decode_lut
-
-
-def to_linear(img: np.ndarray, transfer: str, bit_depth: int) -> np.ndarray:
-    """Decoded image (uint8/uint16/float) -> float32 linear RGB in [0, 1]."""
-    if img.ndim == 2:
-        img = np.repeat(img[:, :, None], 3, axis=2)
-    img = img[..., :3]
-    if img.dtype == np.uint8:
-        if transfer == "srgb":
-            return srgb_decode_lut(8)[img]
-        return img.astype(np.float32) / 255.0
-    if img.dtype == np.uint16:
-        if transfer == "srgb":
-            return srgb_decode_lut(16)[img]
-        return img.astype(np.float32) / 65535.0
-    return img.astype(np.float32)
+from capture_pipeline.exchange.images import decode_image
+from capture_pipeline.imaging.colour import decode_lut, to_linear
 
 
 class FrameReader:
@@ -98,7 +82,7 @@ class FrameReader:
                             f"camera {cam} frame {frame} ({rel})", bgr=bgr, out=out)
 
     def read(self, cam: str, frame: int) -> np.ndarray:
-        return to_linear(self.read_raw(cam, frame), self.transfer, self.bit_depth)
+        return to_linear(self.read_raw(cam, frame), self.transfer)
 
     def decode_table(self, dtype) -> np.ndarray:
         """The table ``lut[code]`` -> float32 linear that :meth:`read` applies to
@@ -111,9 +95,7 @@ def decode_table(dtype: np.dtype, transfer: str) -> np.ndarray:
     bits = {np.dtype(np.uint8): 8, np.dtype(np.uint16): 16}.get(np.dtype(dtype))
     if bits is None:
         raise ValueError(f"decode_table: only uint8/uint16 images have one, got {dtype}")
-    if transfer == "srgb":
-        return srgb_decode_lut(bits).astype(np.float32)
-    return (np.arange(2 ** bits, dtype=np.float64) / (2 ** bits - 1)).astype(np.float32)
+    return decode_lut(bits, transfer)
 
 
 def _video_frame(view, digest: str, ext: str, frame: int) -> np.ndarray:

@@ -28,10 +28,10 @@ exactly where the per-texel view count, taken at the nearest geometry texel, is 
 weights and ``p_k``, ``l_k`` are its positions and level-``L`` samples averaged over the
 geometry corners the view sees (so a view's edge never drags a position off the image):
 the band each view contributes is its image minus the same low band the geometry grid
-blends, interpolated the same way.  Cubic
-is Keys' convolution kernel with ``a = -0.75`` (R. Keys, "Cubic convolution
-interpolation for digital image processing", IEEE TASSP 1981; OpenCV's INTER_CUBIC),
-border replicated; the taps are decoded through ``lut`` before interpolation (linear
+blends, interpolated the same way.  Bilinear and cubic samples are
+:func:`capture_pipeline.imaging.sampling.bilinear3` / :func:`~capture_pipeline.imaging.sampling.cubic3`
+(Keys' cubic convolution, ``a = -0.75``: OpenCV's INTER_CUBIC), inlined, border
+replicated; the taps are decoded through ``lut`` before interpolation (linear
 light).  Every texel is written by exactly one loop iteration, so results do not depend
 on the thread count.
 """
@@ -43,22 +43,11 @@ from numba import types
 from numba.extending import overload
 
 from capture_pipeline.imaging.half import half_bits
+from capture_pipeline.imaging.sampling import bilinear3, clampi, cubic3
 from capture_pipeline.jit import njit, prange
-
 
 #: Texels per side of the square tiles the compose kernel walks (cache blocking).
 _TILE = 32
-
-
-def _tap(img, lut, y, x, ch):  # one decoded sample: lut[code] (integer images) or as is
-    raise NotImplementedError
-
-
-@overload(_tap, inline="always")
-def _tap_impl(img, lut, y, x, ch):
-    if isinstance(img.dtype, types.Integer):
-        return lambda img, lut, y, x, ch: lut[img[y, x, ch]]
-    return lambda img, lut, y, x, ch: img[y, x, ch]
 
 
 def _put(out, ch, r, c, value):  # out[ch, r, c] = value (its half bits for uint16 out)
@@ -75,78 +64,6 @@ def _put_impl(out, ch, r, c, value):
     def put(out, ch, r, c, value):
         out[ch, r, c] = value
     return put
-
-
-@njit(cache=True, inline="always")
-def _cubic_w(t):
-    # Keys (1981) with a = -0.75, the four taps at offsets -1, 0, 1, 2 of fraction t
-    a = np.float32(-0.75)
-    one = np.float32(1)
-    x0 = one + t
-    x1 = t
-    x2 = one - t
-    x3 = np.float32(2) - t
-    w0 = ((a * x0 - np.float32(5) * a) * x0 + np.float32(8) * a) * x0 - np.float32(4) * a
-    w1 = ((a + np.float32(2)) * x1 - (a + np.float32(3))) * x1 * x1 + one
-    w2 = ((a + np.float32(2)) * x2 - (a + np.float32(3))) * x2 * x2 + one
-    w3 = ((a * x3 - np.float32(5) * a) * x3 + np.float32(8) * a) * x3 - np.float32(4) * a
-    return w0, w1, w2, w3
-
-
-@njit(cache=True, inline="always")
-def _clampi(i, n):
-    # unsigned: array indexing then skips its negative-index wraparound branch
-    return np.uintp(0 if i < 0 else (n - 1 if i >= n else i))
-
-
-@njit(cache=True, inline="always")
-def _bilinear3(img, lut, x, y):
-    """Bilinear sample (r, g, b) of ``img (H, W, 3)`` at ``(x, y)``, border replicated."""
-    H, W = img.shape[0], img.shape[1]
-    x0 = np.floor(x)
-    y0 = np.floor(y)
-    fx = np.float32(x - x0)
-    fy = np.float32(y - y0)
-    xi, yi = int(x0), int(y0)
-    xa, xb = _clampi(xi, W), _clampi(xi + 1, W)
-    ya, yb = _clampi(yi, H), _clampi(yi + 1, H)
-    w00 = (np.float32(1) - fx) * (np.float32(1) - fy)
-    w01 = fx * (np.float32(1) - fy)
-    w10 = (np.float32(1) - fx) * fy
-    w11 = fx * fy
-    r = (_tap(img, lut, ya, xa, 0) * w00 + _tap(img, lut, ya, xb, 0) * w01
-         + _tap(img, lut, yb, xa, 0) * w10 + _tap(img, lut, yb, xb, 0) * w11)
-    g = (_tap(img, lut, ya, xa, 1) * w00 + _tap(img, lut, ya, xb, 1) * w01
-         + _tap(img, lut, yb, xa, 1) * w10 + _tap(img, lut, yb, xb, 1) * w11)
-    b = (_tap(img, lut, ya, xa, 2) * w00 + _tap(img, lut, ya, xb, 2) * w01
-         + _tap(img, lut, yb, xa, 2) * w10 + _tap(img, lut, yb, xb, 2) * w11)
-    return r, g, b
-
-
-@njit(cache=True, inline="always")
-def _cubic3(img, lut, x, y):
-    """Bicubic sample (r, g, b) (Keys, a = -0.75) of ``img (H, W, 3)``, border replicated."""
-    H, W = img.shape[0], img.shape[1]
-    x0 = np.floor(x)
-    y0 = np.floor(y)
-    xi, yi = int(x0), int(y0)
-    wx0, wx1, wx2, wx3 = _cubic_w(np.float32(x - x0))
-    wy0, wy1, wy2, wy3 = _cubic_w(np.float32(y - y0))
-    c0, c1, c2, c3 = (_clampi(xi - 1, W), _clampi(xi, W), _clampi(xi + 1, W),
-                      _clampi(xi + 2, W))
-    r = np.float32(0)
-    g = np.float32(0)
-    b = np.float32(0)
-    for j in range(4):
-        yy = _clampi(yi - 1 + j, H)
-        wy = wy0 if j == 0 else (wy1 if j == 1 else (wy2 if j == 2 else wy3))
-        r += wy * (_tap(img, lut, yy, c0, 0) * wx0 + _tap(img, lut, yy, c1, 0) * wx1
-                   + _tap(img, lut, yy, c2, 0) * wx2 + _tap(img, lut, yy, c3, 0) * wx3)
-        g += wy * (_tap(img, lut, yy, c0, 1) * wx0 + _tap(img, lut, yy, c1, 1) * wx1
-                   + _tap(img, lut, yy, c2, 1) * wx2 + _tap(img, lut, yy, c3, 1) * wx3)
-        b += wy * (_tap(img, lut, yy, c0, 2) * wx0 + _tap(img, lut, yy, c1, 2) * wx1
-                   + _tap(img, lut, yy, c2, 2) * wx2 + _tap(img, lut, yy, c3, 2) * wx3)
-    return r, g, b
 
 
 @njit(cache=True, parallel=True)
@@ -169,24 +86,24 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
         gy = (np.float32(r) + half) * s - half
         y0 = np.floor(gy)
         fy = np.float32(gy - y0)
-        ya, yb = _clampi(int(y0), G), _clampi(int(y0) + 1, G)
-        gyn = _clampi(int(np.rint(gy)), G)
+        ya, yb = clampi(int(y0), G), clampi(int(y0) + 1, G)
+        gyn = clampi(int(np.rint(gy)), G)
         grow = gyn * G
         for c in range(c0, min(R, c0 + _TILE)):
             if not inside[r, c]:
                 continue
             gx = (np.float32(c) + half) * s - half
-            b0, b1, b2 = _bilinear3(low, lut, gx, gy)
+            b0, b1, b2 = bilinear3(low, lut, gx, gy)
             x0 = np.floor(gx)
             fx = np.float32(gx - x0)
-            xa, xb = _clampi(int(x0), G), _clampi(int(x0) + 1, G)
+            xa, xb = clampi(int(x0), G), clampi(int(x0) + 1, G)
             w00 = (one - fx) * (one - fy)
             w01 = fx * (one - fy)
             w10 = (one - fx) * fy
             w11 = fx * fy
             cov = (cover[ya, xa] * w00 + cover[ya, xb] * w01 + cover[yb, xa] * w10
                    + cover[yb, xb] * w11)
-            gxn = _clampi(int(np.rint(gx)), G)
+            gxn = clampi(int(np.rint(gx)), G)
             g = grow + gxn
             if cover[gyn, gxn] == zero:
                 cov = zero  # the nearest grid texel is unseen: so is this texel
@@ -261,9 +178,9 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
                 if use_power:
                     w = w ** detail_power
                 if cubic:
-                    s0, s1, s2 = _cubic3(images[v], lut, px, py)
+                    s0, s1, s2 = cubic3(images[v], lut, px, py)
                 else:
-                    s0, s1, s2 = _bilinear3(images[v], lut, px, py)
+                    s0, s1, s2 = bilinear3(images[v], lut, px, py)
                 d0 = s0 - l0
                 d1 = s1 - l1
                 d2 = s2 - l2
@@ -291,9 +208,9 @@ def _low_band(wd, pxd, img, lut, M, level_scale, cubic, lnum, lden, keep, lsamp)
         x = pxd[i, 0] * level_scale
         y = pxd[i, 1] * level_scale
         if cubic:
-            r, g, b = _cubic3(img, lut, x, y)
+            r, g, b = cubic3(img, lut, x, y)
         else:
-            r, g, b = _bilinear3(img, lut, x, y)
+            r, g, b = bilinear3(img, lut, x, y)
         if keep:
             lsamp[i, 0] = r
             lsamp[i, 1] = g

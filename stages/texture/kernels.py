@@ -3,7 +3,7 @@
 For one camera and the geometry grid's texels ``P (N, 3)`` float32 mm (world) with unit
 normals ``Nrm (N, 3)``, :func:`view_pass` evaluates in one loop what
 :func:`capture_pipeline.geometry.camera.project32`, :func:`capture_pipeline.geometry.visibility.point_visibility`
-and :func:`capture_pipeline.imaging.blend.view_weight` compute with numpy (same formulas, float32,
+and :func:`tests.stages.texture.test_kernels.view_weight` compute with numpy (same formulas, float32,
 the tests hold them equal): the cosine to the camera, the distorted pixel (NaN beyond
 twice the image's half diagonal), the depth test against the camera's z-buffer at the
 nearest buffer pixel with a relative epsilon, the edge distance, and
@@ -19,13 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 from capture_pipeline.geometry.camera import distort_xy_jit
+from capture_pipeline.imaging.ramp import smoothstep1
 from capture_pipeline.jit import njit, prange
-
-
-@njit(cache=True, inline="always")
-def _smoothstep(x):
-    x = min(max(x, np.float32(0)), np.float32(1))
-    return x * x * (np.float32(3) - np.float32(2) * x)
 
 
 @njit(cache=True, inline="always")
@@ -89,7 +84,7 @@ def _view_pass(P, Nrm, texel, C, Rm, t, K, dist, r2_max, depth, edge, scale, eps
         ed = edge[yi, xi]
         c = min(max(cos, np.float32(0)), one)
         s = (focal / z) / ref
-        fade_w = _smoothstep(ed / fade)
+        fade_w = smoothstep1(ed / fade)
         wt = _pow(c, cos_power + one) * _pow(s, fp2) * fade_w
         w_out[i] = wt
         if wt > 0:

@@ -162,7 +162,7 @@ def test_colorchecker_photo_patches_match_opencv_measurement():
     ref = np.loadtxt(DATA / "ccm_test_data.txt")
     assert np.abs(means - ref).max() < 0.01
     # A fitted 3x4 correction brings the photo closer to the chart's reference colours.
-    from capture_pipeline.exchange.images import srgb_decode
+    from capture_pipeline.imaging.colour import srgb_decode
     lin, _ = col.patch_means(srgb_decode(bgr[..., ::-1] / 255.0), quads)
     R = col.reference_linear_srgb()
     M = col.fit_correction(lin, R)

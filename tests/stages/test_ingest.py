@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
+from capture_pipeline.engine.testing import run_stage
 from capture_pipeline.errors import InputError
 from capture_pipeline.schemas.capture import FrameReader
 from capture_pipeline.store import Store
-from capture_pipeline.engine.testing import run_stage
 from tests.conftest import make_capture, store_snapshot
 
 
@@ -128,9 +128,10 @@ def test_bad_capture_json(tmp_path, store):
 def test_decode_table_is_what_read_applies(transfer, dtype):
     """FrameReader.decode_table(dtype)[codes] == to_linear(codes) (what read() returns for
     read_raw()'s images): the texture stage keeps frames as read and decodes per tap."""
-    from capture_pipeline.schemas.capture import decode_table, to_linear
+    from capture_pipeline.imaging.colour import to_linear
+    from capture_pipeline.schemas.capture import decode_table
 
     codes = np.random.default_rng(0).integers(0, np.iinfo(dtype).max + 1, (5, 7, 3)).astype(dtype)
-    np.testing.assert_array_equal(decode_table(dtype, transfer)[codes], to_linear(codes, transfer, 8))
+    np.testing.assert_array_equal(decode_table(dtype, transfer)[codes], to_linear(codes, transfer))
     with pytest.raises(ValueError, match="only uint8/uint16"):
         decode_table(np.float32, transfer)

@@ -129,28 +129,6 @@ def test_corrupt_exr_raises_input_error(tmp_path):
         im.read_image(tmp_path / "g.exr")
 
 
-def test_srgb_curve_reference_points_and_inverse():
-    # IEC 61966-2-1: 0.0031308 -> 0.04045 (the toe), 0.5 -> 0.7353569, 0.18 -> 0.4613561
-    lin = np.array([0.0, 0.0031308, 0.18, 0.5, 1.0], np.float32)
-    enc = im.srgb_encode(lin)
-    np.testing.assert_allclose(enc, [0.0, 0.04045, 0.4613561, 0.7353569, 1.0], atol=2e-5)
-    x = np.linspace(0, 1, 1001, dtype=np.float32)
-    np.testing.assert_allclose(im.srgb_decode(im.srgb_encode(x)), x, atol=1e-5)
-    lut = im.srgb_decode_lut(8)
-    assert lut.shape == (256,) and lut[0] == 0 and abs(lut[255] - 1) < 1e-6
-    assert np.all(np.diff(lut) > 0)
-
-
-def test_fast_srgb8_table_is_within_one_code():
-    """to_srgb8_fast (16-bit table) equals to_srgb8 on all but a few values near code
-    boundaries, and is never more than one code off; 0, 1 and out-of-range values clip."""
-    rng = np.random.default_rng(0)
-    x = np.concatenate([rng.random(200_000, dtype=np.float32) ** 3, [-1.0, 0.0, 1.0, 2.0]]).astype(np.float32)
-    a, b = im.to_srgb8(x).astype(int), im.to_srgb8_fast(x).astype(int)
-    assert np.abs(a - b).max() <= 1 and (a != b).mean() < 0.01
-    assert b[-4:].tolist() == [0, 0, 255, 255]
-
-
 def test_bad_bytes_raise_input_error():
     with pytest.raises(InputError, match="broken.png"):
         im.decode_image(b"not an image", ".png", "broken.png")

@@ -47,6 +47,39 @@ def test_barycentrics_reproduce_pixel_centres():
     assert abs(m.sum() - a) < 0.1 * a + 40
 
 
+def test_triangle_weights_numpy_and_compiled_agree_bitwise():
+    """geometry.triangle: barycentric_of reproduces random points from the corners (and
+    extrapolates outside), degenerate triangles give NaN; the z-buffer's compiled
+    edge_terms / weights give the numpy functions' bits (one formula, two compilations)."""
+    from capture_pipeline.geometry import triangle as T
+    from capture_pipeline.geometry import zbuffer as Z
+    from capture_pipeline.jit import njit
+
+    rng = np.random.default_rng(3)
+    tri = rng.uniform(-50, 50, (5000, 3, 2))
+    pts = rng.uniform(-60, 60, (5000, 2))
+    b = T.barycentric_of(pts, tri)
+    l2 = 1 - b[:, 0] - b[:, 1]
+    back = b[:, :1] * tri[:, 0] + b[:, 1:] * tri[:, 1] + l2[:, None] * tri[:, 2]
+    ok = np.abs(T.edge_terms(*tri.reshape(-1, 6).T)[0]) > 1.0  # well-conditioned
+    assert np.abs(back - pts)[ok].max() < 1e-9
+    assert np.isnan(T.barycentric_of(np.zeros((1, 2)), np.zeros((1, 3, 2)))).all()
+
+    @njit(cache=False)
+    def compiled(tri, pts, out):
+        for i in range(tri.shape[0]):
+            det, n0, n1, n2, n3 = Z._edge_terms(tri[i, 0, 0], tri[i, 0, 1], tri[i, 1, 0], tri[i, 1, 1],
+                                                tri[i, 2, 0], tri[i, 2, 1])
+            inv = 1.0 / det
+            out[i, 0], out[i, 1], out[i, 2] = Z._weights(n0 * inv, n1 * inv, n2 * inv, n3 * inv,
+                                                         pts[i, 0] - tri[i, 2, 0], pts[i, 1] - tri[i, 2, 1])
+
+    out = np.empty((len(pts), 3))
+    compiled(tri, pts, out)
+    ref = np.stack(T.barycentric(T.edge_coefficients(tri), pts[:, 0], pts[:, 1]), axis=1)
+    assert np.array_equal(out, ref)
+
+
 def test_overlap_lowest_index_wins():
     """Overlapping UV triangles resolve deterministically to the lower triangle index."""
     xy = np.array([[0, 0], [20, 0], [0, 20], [0, 0], [20, 0], [0, 20]], float)

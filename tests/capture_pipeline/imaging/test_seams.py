@@ -1,14 +1,13 @@
-"""Texture QA maths (capture_pipeline.imaging.seams): seam sample pairs, seam / interior steps,
-PSNR and SSIM against closed-form answers."""
+"""Texture QA maths (capture_pipeline.imaging.seams): seam sample pairs, seam / interior steps
+against closed-form answers."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from capture_pipeline.imaging.seams import (interior_step, masked_psnr, masked_ssim, psnr, seam_ratio,
-                                    seam_samples, ssim_map)
 from capture_pipeline.geometry.texel_map import build_texel_map, interpolate
+from capture_pipeline.imaging.seams import interior_step, seam_ratio, seam_samples
 
 
 def _strip():
@@ -92,25 +91,8 @@ def test_interior_step_of_a_ramp():
     assert interior_step(t, np.ones((R, R), bool)) == pytest.approx(0.5 / R, rel=1e-3)
 
 
-def test_psnr_and_ssim_known_values():
-    """PSNR of a uniform error e is -20 log10(e); identical images have SSIM 1 and a
-    mask selects texels; a noisy copy scores lower."""
-    rng = np.random.default_rng(0)
-    a = rng.uniform(0.2, 0.8, (64, 64, 3))
-    assert psnr(a, a + 0.01) == pytest.approx(40.0)
-    m = np.zeros((64, 64), bool)
-    m[10:30, 10:30] = True
-    assert masked_psnr(a, a + 0.01 * m[:, :, None], m) == pytest.approx(40.0)
-    assert masked_ssim(a, a, m) == pytest.approx(1.0)
-    assert ssim_map(a, a + rng.normal(0, 0.1, a.shape)).mean() < 0.9
-
-
 def test_bad_shapes():
-    """Mismatched images or masks and malformed layouts raise ValueError."""
-    with pytest.raises(ValueError, match=r"masked_psnr: shapes"):
-        masked_psnr(np.zeros((4, 4, 3)), np.zeros((4, 5, 3)), np.ones((4, 4), bool))
-    with pytest.raises(ValueError, match=r"ssim_map: expected two"):
-        ssim_map(np.zeros((4, 4)), np.zeros((5, 4)))
+    """A malformed layout raises ValueError naming what was expected."""
     with pytest.raises(ValueError, match=r"faces and face_uvs must both be \(F, 3\)"):
         seam_samples(np.zeros((2, 3), int), np.zeros((3, 3), int), np.zeros((4, 2)), 16)
 
@@ -138,4 +120,5 @@ def test_interior_step_strips_and_planes_equal_the_plain_formula(monkeypatch):
     ref3 = float(np.concatenate([dh3, dv3]).mean())
     assert S.interior_step(t, m, row_stride=3) == pytest.approx(ref3, rel=1e-6)
     assert ref3 == pytest.approx(ref, rel=0.02)
-    assert S.interior_step(np.ascontiguousarray(np.moveaxis(t, 2, 0)), m, channels_first=True) == pytest.approx(ref, rel=1e-6)
+    planes = np.ascontiguousarray(np.moveaxis(t, 2, 0))
+    assert S.interior_step(planes, m, channels_first=True) == pytest.approx(ref, rel=1e-6)

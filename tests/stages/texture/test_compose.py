@@ -1,15 +1,16 @@
 """The fused full-resolution compose (stages.texture.compose) against a float64 numpy
 transcription of its formula (module docstring: bilinear low band + weighted high band of
 the K best views, Keys cubic taps decoded through the table minus the view's own low band,
-positions and low band averaged over the corners a view sees), on random views; the integer and float image paths agree; the
-result does not depend on the thread count; the gutter copy and the low band."""
+positions and low band averaged over the corners a view sees), on random views; the integer
+and float image paths agree; the result does not depend on the thread count; the gutter
+copy and the low band."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from capture_pipeline.imaging.blend import lowpass_pyramid
+from capture_pipeline.imaging.pyramid import lowpass_pyramid
 from stages.texture.compose import compose, copy_gutter, low_band
 from stages.texture.kernels import top_views
 

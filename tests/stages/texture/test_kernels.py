@@ -1,8 +1,8 @@
 """The compiled per-view pass (stages.texture.kernels) against the numpy functions
-it fuses (camera.project32, visibility.point_visibility, blend.view_weight), top_views
-against blend.top_k, and interpolate against texel_map.interpolate, on the two-square
-scene of test_visibility (a depth test with a closed-form answer) seen by a distorted
-camera."""
+it fuses (camera.project32, visibility.point_visibility, the weight formula: view_weight
+here), top_views against a stable argsort (top_k here), and interpolate against
+texel_map.interpolate, on the two-square scene of test_visibility (a depth test with a
+closed-form answer) seen by a distorted camera."""
 
 from __future__ import annotations
 
@@ -10,10 +10,55 @@ import numpy as np
 import pytest
 
 from capture_pipeline.geometry.rotation import look_at
-from capture_pipeline.imaging.blend import smoothstep, top_k, view_weight
+from capture_pipeline.geometry.visibility import camera_maps, point_visibility
+from capture_pipeline.imaging.ramp import smoothstep
 from capture_pipeline.schemas.rig import RigCamera
 from stages.texture.kernels import interpolate, top_views, view_pass
-from capture_pipeline.geometry.visibility import camera_maps, point_visibility
+
+
+def view_weight(cos_theta: np.ndarray, z: np.ndarray, focal: float, edge_dist: np.ndarray,
+                visible: np.ndarray, *, cos_power: float, footprint_power: float,
+                ref_scale: float, fade_px: float, cos_limit: float) -> np.ndarray:
+    """The blend weight ``(N,)`` float32 of one view in numpy (docs/texture.md; the formula
+    view_pass compiles): ``cos^(k+1) ((f / z) / ref)^(2 p) smoothstep(edge / fade)``, 0
+    unless visible and ``cos > cos_limit``."""
+    c = np.clip(cos_theta, 0.0, 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(z > 0, (focal / z) / ref_scale, 0.0)
+    w = np.power(c, cos_power + 1.0) * np.power(scale, 2.0 * footprint_power)
+    w *= smoothstep(edge_dist / max(fade_px, 1e-6))
+    ok = visible & (cos_theta > cos_limit)
+    return np.where(ok, w, 0.0).astype(np.float32)
+
+
+def top_k(weights: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices ``(N, k)`` and weights ``(N, k)`` of the ``k`` largest of ``(N, V)``, best
+    first (ties broken by the lower view index: a stable sort of ``-w``)."""
+    k = min(k, weights.shape[1])
+    order = np.argsort(-weights, axis=1, kind="stable")[:, :k]
+    return order.astype(np.int16), np.take_along_axis(weights, order, axis=1)
+
+
+def _w(cos, z=1000.0, ed=100.0, vis=True, **kw):
+    args = dict(cos_power=2.0, footprint_power=1.0, ref_scale=1.0, fade_px=20.0,
+                cos_limit=float(np.cos(np.radians(75))))
+    args.update(kw)
+    return view_weight(np.atleast_1d(np.float32(cos)), np.atleast_1d(np.float32(z)), 1000.0,
+                       np.atleast_1d(np.float32(ed)), np.atleast_1d(vis), **args)[0]
+
+
+def test_view_weight_known_values():
+    """The reference formula: frontal unfaded at f = z gives 1; cos 0.5 gives 0.125 for
+    k = 2; half the distance gives 4x (footprint); hidden, beyond the grazing limit or at
+    an edge gives 0; half the fade distance gives smoothstep(0.5) = 0.5; top_k orders by
+    weight with ties to the lower view."""
+    assert _w(1.0) == pytest.approx(1.0)
+    assert _w(0.5) == pytest.approx(0.125)
+    assert _w(1.0, z=500.0) == pytest.approx(4.0)
+    assert _w(1.0, vis=False) == 0 and _w(0.2) == 0 and _w(1.0, ed=0.0) == 0
+    assert _w(1.0, ed=10.0) == pytest.approx(0.5)
+    i, w = top_k(np.array([[0.1, 0.5, 0.5, 0.0]], np.float32), 2)
+    assert i.tolist() == [[1, 2]] and w.tolist() == [[0.5, 0.5]]
 
 
 def _scene(dist=(-0.12, 0.05, 0.001, -0.0008, 0.01)):
@@ -79,7 +124,7 @@ def test_view_pass_equals_the_numpy_functions(scale):
 
 def test_top_views_equals_top_k():
     """The k largest positive weights per texel, best first, ties to the lower view
-    (blend.top_k on the transpose), -1 past the last; count and sum of positive weights."""
+    (top_k on the transpose), -1 past the last; count and sum of positive weights."""
     rng = np.random.default_rng(1)
     W = rng.choice([0.0, 0.0, 0.5, 1.0, 2.0], size=(7, 5000)).astype(np.float32)
     W += np.where(W > 0, rng.integers(0, 2, W.shape) * 0.25, 0).astype(np.float32)
@@ -95,7 +140,8 @@ def test_top_views_equals_top_k():
 def test_interpolate_equals_texel_map_interpolate():
     """Barycentric interpolation (and its unit-length variant for normals) equals
     texel_map.interpolate."""
-    from capture_pipeline.geometry.texel_map import build_texel_map, interpolate as ref
+    from capture_pipeline.geometry.texel_map import build_texel_map
+    from capture_pipeline.geometry.texel_map import interpolate as ref
 
     uvs = np.array([[0.1, 0.1], [0.9, 0.1], [0.9, 0.9], [0.1, 0.9]])
     fu = np.array([[0, 1, 2], [0, 2, 3]])
