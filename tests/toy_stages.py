@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capture_pipeline.errors import InputError
 from capture_pipeline.engine.registry import register
 from capture_pipeline.engine.stage import Chunked, Input, Raw, Result, Stage, field_doc
+from capture_pipeline.errors import InputError
 
 
 @dataclass(frozen=True)
