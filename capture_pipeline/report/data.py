@@ -14,7 +14,7 @@ from capture_pipeline.store import Store
 
 def page_for(store: Store, level: str, owner: str, stage: str, status: str,
              artifact_id: str | None, version: str = "", error: str = ""):
-    from capture_pipeline.report.html import Page  # noqa: PLC0415
+    from capture_pipeline.report.html import Page
 
     page = Page(level=level, owner=owner, stage=stage, status=status,
                 artifact_id=artifact_id, version=version, error=error)
