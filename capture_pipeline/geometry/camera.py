@@ -40,7 +40,6 @@ import cv2
 import numpy as np
 
 from capture_pipeline.geometry.rotation import rodrigues, rotmats
-from capture_pipeline.jit import njit
 
 # ---------------------------------------------------------------- the formula
 
@@ -61,10 +60,18 @@ def distort_xy(x, y, k1, k2, p1, p2, k3, one=1):
     return xd, yd, r2, radial
 
 
-#: :func:`distort_xy` compiled for per-element use inside numba kernels (inlined).
-#: Numba's on-disk cache of a kernel that inlines it is keyed on the kernel's own file:
-#: after editing :func:`distort_xy`, clear the ``__pycache__/*.nbi`` of its callers.
-distort_xy_jit = njit(cache=True, inline="always")(distort_xy)
+def __getattr__(name: str):
+    """``distort_xy_jit``: :func:`distort_xy` compiled for per-element use inside numba
+    kernels (inlined), made on first use so that importing the camera model (every stage,
+    the CLI's no-op rerun) does not import numba.  Numba's on-disk cache of a kernel that
+    inlines it is keyed on the kernel's own file: after editing :func:`distort_xy`, clear
+    the ``__pycache__/*.nbi`` of its callers."""
+    if name == "distort_xy_jit":
+        from capture_pipeline.jit import njit
+
+        globals()[name] = njit(cache=True, inline="always")(distort_xy)
+        return globals()[name]
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # ---------------------------------------------------------------- checks

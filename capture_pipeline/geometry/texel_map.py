@@ -251,16 +251,20 @@ def _open_memoised(m, key: str) -> "TexelMap | None":
     return tm if tm.digest == key else None
 
 
-def interpolate(tm: TexelMap, corner_values: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Barycentric interpolation of per-vertex values ``(V, C)`` at every listed texel,
-    using the triangles' vertex indices ``faces (F, 3)`` -> ``(N, C)`` float32."""
-    vals = np.asarray(corner_values, dtype=np.float32)
+def interpolate(tm: TexelMap, corner_values: np.ndarray, faces: np.ndarray, normalise: bool = False
+                ) -> np.ndarray:
+    """Barycentric interpolation of per-vertex values ``(V, C)`` at every listed texel of
+    ``tm``, using the triangles' vertex indices ``faces (F, 3)`` -> ``(N, C)`` float32
+    (``v2 + b0 (v0 - v2) + b1 (v1 - v2)``, compiled); with ``normalise`` each row is scaled
+    to unit length (normals)."""
+    vals = np.ascontiguousarray(corner_values, dtype=np.float32)
     faces = np.asarray(faces)
     if faces.ndim != 2 or faces.shape[1] != 3 or vals.ndim != 2:
         raise ValueError(f"interpolate: expected values (V, C) and faces (F, 3), got {vals.shape} "
                          f"and {faces.shape}")
-    f = faces[tm.tri]
-    b0 = tm.bary[:, :1]
-    b1 = tm.bary[:, 1:2]
-    v0, v1, v2 = vals[f[:, 0]], vals[f[:, 1]], vals[f[:, 2]]
-    return v2 + b0 * (v0 - v2) + b1 * (v1 - v2)
+    from capture_pipeline.geometry.texel_kernels import interpolate_texels  # numba, on first use
+
+    out = np.empty((tm.tri.shape[0], vals.shape[1]), np.float32)
+    interpolate_texels(np.ascontiguousarray(tm.tri, np.int32), np.ascontiguousarray(tm.bary, np.float32),
+                 np.ascontiguousarray(faces, np.int64), vals, out, bool(normalise))
+    return out

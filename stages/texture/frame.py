@@ -15,7 +15,7 @@ import numpy as np
 from capture_pipeline.errors import InputError
 from capture_pipeline.geometry.camera import project32
 from capture_pipeline.geometry.mesh import vertex_normals
-from capture_pipeline.geometry.texel_map import TexelMap, get_texel_map
+from capture_pipeline.geometry.texel_map import TexelMap, get_texel_map, interpolate
 from capture_pipeline.geometry.visibility import camera_maps
 from capture_pipeline.imaging.fill import fill_nearest
 from capture_pipeline.imaging.pyramid import lowpass_pyramid
@@ -340,12 +340,10 @@ def _surface(mesh: FrameMesh, gm: TexelMap):
     """``verts (V, 3)`` float32, ``faces (F, 3)`` int64 and, per geometry-grid texel of
     ``gm``, its surface position ``P (Ng, 3)`` mm and unit normal ``Nrm (Ng, 3)``
     (area-weighted vertex normals interpolated)."""
-    from stages.texture.kernels import interpolate
-
     verts = np.asarray(mesh.vertices, dtype=np.float32)
     faces = np.asarray(mesh.faces, dtype=np.int64)
-    P = interpolate(gm.tri, gm.bary, faces, verts)
-    Nrm = interpolate(gm.tri, gm.bary, faces, vertex_normals(verts, faces), normalise=True)
+    P = interpolate(gm, verts, faces)
+    Nrm = interpolate(gm, vertex_normals(verts, faces), faces, normalise=True)
     return verts, faces, P, Nrm
 
 

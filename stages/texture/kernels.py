@@ -157,33 +157,3 @@ def top_views(W: np.ndarray, k: int):
     wsum = np.empty(n, np.float32)
     _top_views(np.ascontiguousarray(W, np.float32), k, topi, topw, count, wsum)
     return topi, topw, count, wsum
-
-
-@njit(cache=True, parallel=True)
-def _interpolate(tri, bary, faces, vals, out, normalise):
-    for i in prange(tri.shape[0]):
-        f = tri[i]
-        b0, b1 = bary[i, 0], bary[i, 1]
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        nn = np.float32(0)
-        for ch in range(vals.shape[1]):
-            v2 = vals[c, ch]
-            x = v2 + b0 * (vals[a, ch] - v2) + b1 * (vals[b, ch] - v2)
-            out[i, ch] = x
-            nn += x * x
-        if normalise:
-            inv = np.float32(1) / max(np.sqrt(nn), np.float32(1e-12))
-            for ch in range(vals.shape[1]):
-                out[i, ch] *= inv
-
-
-def interpolate(tri: np.ndarray, bary: np.ndarray, faces: np.ndarray, values: np.ndarray,
-                normalise: bool = False) -> np.ndarray:
-    """Compiled :func:`capture_pipeline.geometry.texel_map.interpolate`: per-vertex ``values (V, C)``
-    at texels on triangles ``tri (N,)`` with barycentrics ``bary (N, 2)`` -> ``(N, C)``
-    float32; with ``normalise`` each row scaled to unit length (normals)."""
-    vals = np.ascontiguousarray(values, np.float32)
-    out = np.empty((tri.shape[0], vals.shape[1]), np.float32)
-    _interpolate(np.ascontiguousarray(tri, np.int32), np.ascontiguousarray(bary, np.float32),
-                 np.ascontiguousarray(faces, np.int64), vals, out, bool(normalise))
-    return out

@@ -6,8 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from capture_pipeline.geometry.texel_map import (TexelMap, build_texel_map, get_texel_map, interpolate,
-                                        layout_digest)
+from capture_pipeline.geometry.texel_map import TexelMap, build_texel_map, get_texel_map, interpolate, layout_digest
 from capture_pipeline.geometry.uv import texel_centers
 
 
@@ -162,3 +161,27 @@ def test_memoised_map_is_still_written_to_a_new_store(tmp_path):
     assert get_texel_map(uvs, fuv, 64, 2, memo=b) is tm  # the memo answered
     key = layout_digest(uvs, fuv, 64, 2)
     assert b.lookup(key) is not None and b.lookup(key).digest == a.lookup(key).digest
+
+
+def _interpolate_reference(tm, vals, faces):
+    """The formula in numpy: v2 + b0 (v0 - v2) + b1 (v1 - v2) per texel, float32."""
+    f = faces[tm.tri]
+    b0, b1 = tm.bary[:, :1], tm.bary[:, 1:2]
+    v0, v1, v2 = vals[f[:, 0]], vals[f[:, 1]], vals[f[:, 2]]
+    return v2 + b0 * (v0 - v2) + b1 * (v1 - v2)
+
+
+def test_interpolate_is_the_barycentric_formula_bit_for_bit():
+    """The compiled interpolation equals the numpy formula exactly (same operation order, float32),
+    on the ICT head's layout, and its unit-length variant normalises each row."""
+    from capture_pipeline.geometry.uv import pack_udim
+    from fixtures.assets import ict_head_npz
+
+    d = np.load(ict_head_npz())
+    uvs = pack_udim(d["uvs"])
+    tm = build_texel_map(uvs, d["face_uvs"], 256, 2)
+    vals = np.random.default_rng(2).normal(size=(len(d["vertices"]), 3)).astype(np.float32)
+    out = interpolate(tm, vals, d["faces"])
+    assert np.array_equal(out, _interpolate_reference(tm, vals, d["faces"]))
+    unit = interpolate(tm, vals, d["faces"], normalise=True)
+    np.testing.assert_allclose(unit, out / np.linalg.norm(out, axis=1, keepdims=True), atol=1e-6)

@@ -1,7 +1,6 @@
 """The compiled per-view pass (stages.texture.kernels) against the numpy functions
 it fuses (camera.project32, visibility.point_visibility, the weight formula: view_weight
-here), top_views against a stable argsort (top_k here), and interpolate against
-texel_map.interpolate, on the two-square scene of test_visibility (a depth test with a
+here) and top_views against a stable argsort (top_k here), on the two-square scene of test_visibility (a depth test with a
 closed-form answer) seen by a distorted camera."""
 
 from __future__ import annotations
@@ -13,7 +12,7 @@ from capture_pipeline.geometry.rotation import look_at
 from capture_pipeline.geometry.visibility import camera_maps, point_visibility
 from capture_pipeline.imaging.ramp import smoothstep
 from capture_pipeline.schemas.rig import RigCamera
-from stages.texture.kernels import interpolate, top_views, view_pass
+from stages.texture.kernels import top_views, view_pass
 
 
 def view_weight(cos_theta: np.ndarray, z: np.ndarray, focal: float, edge_dist: np.ndarray,
@@ -135,22 +134,6 @@ def test_top_views_equals_top_k():
     np.testing.assert_array_equal(topw, np.where(rw > 0, rw, 0).T)
     np.testing.assert_array_equal(count, (W > 0).sum(axis=0))
     np.testing.assert_allclose(wsum, W.sum(axis=0), rtol=1e-6)
-
-
-def test_interpolate_equals_texel_map_interpolate():
-    """Barycentric interpolation (and its unit-length variant for normals) equals
-    texel_map.interpolate."""
-    from capture_pipeline.geometry.texel_map import build_texel_map
-    from capture_pipeline.geometry.texel_map import interpolate as ref
-
-    uvs = np.array([[0.1, 0.1], [0.9, 0.1], [0.9, 0.9], [0.1, 0.9]])
-    fu = np.array([[0, 1, 2], [0, 2, 3]])
-    tm = build_texel_map(uvs, fu, 64, 2)
-    vals = np.random.default_rng(2).normal(size=(4, 3)).astype(np.float32)
-    out = interpolate(tm.tri, tm.bary, fu, vals)
-    np.testing.assert_allclose(out, ref(tm, vals, fu), atol=1e-6)
-    unit = interpolate(tm.tri, tm.bary, fu, vals, normalise=True)
-    np.testing.assert_allclose(unit, out / np.linalg.norm(out, axis=1, keepdims=True), atol=1e-6)
 
 
 def test_bad_shapes():
