@@ -103,18 +103,18 @@ def chained(dets, obj, size, parent, flags=0):
     while stack:
         a = stack.pop()
         for b in children.get(a, []):
-            O, A, B = [], [], []
+            objs, A, B = [], [], []
             for p in sorted(set(dets[a]) & set(dets[b])):
                 ia, pa = dets[a][p]
                 ib, pb = dets[b][p]
                 common, ka, kb = np.intersect1d(ia, ib, return_indices=True)
                 if len(common) < 6:
                     continue
-                O.append(obj[common].astype(np.float32))
+                objs.append(obj[common].astype(np.float32))
                 A.append(pa[ka].astype(np.float32))
                 B.append(pb[kb].astype(np.float32))
-            out = cv2.stereoCalibrate(O, A, B, K[a], dist[a], K[b], dist[b], size,
-                                      flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit)
+            out = cv2.stereoCalibrate(objs, A, B, K[a], dist[a], K[b], dist[b], size,
+                                         flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit)
             Rba, tba = out[5], out[6].ravel()
             Ra, ta = extr[a]
             extr[b] = (Rba @ Ra, Rba @ ta + tba)
@@ -124,7 +124,7 @@ def chained(dets, obj, size, parent, flags=0):
 
 # ---------------------------------------------------------------- mrcal (subprocess)
 
-_MRCAL_SCRIPT = r'''
+_MRCAL_SCRIPT = (r'''
 import json, resource, sys, time
 import numpy as np
 import mrcal
@@ -223,11 +223,12 @@ for mode in ("plain", "default"):
     self_px = [float(np.sqrt(np.mean(mrcal.projection_diff((m, m), gridn_width=24, gridn_height=18,
                                                            distance=float(depth[i]), use_uncertainties=False)[0] ** 2)))
                for i, m in enumerate(models[mode])]
-    self_fit = [float(np.sqrt(np.mean(implied_diff(m, m, float(depth[i]))[0] ** 2))) for i, m in enumerate(models[mode])]
+    self_fit = [float(np.sqrt(np.mean(implied_diff(m, m, float(depth[i]))[0] ** 2)))'''
+r''' for i, m in enumerate(models[mode])]
     out["modes"][mode].update(compare=cmp, projection_diff_self_px=self_px, implied_fit_self_px=self_fit)
 out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 json.dump(out, open(sys.argv[2], "w"))
-'''
+''')
 
 
 def mrcal_available() -> bool:
@@ -314,7 +315,7 @@ def main(data: Path | None = None) -> dict:
     (``python -m bench.bench_calib --data DIR``, e.g. a capture rendered earlier)."""
     from calib import graph
     from calib.solve import solve_rig
-    from calib.stage import Config, detect_session, read_session, _median_depth
+    from calib.stage import Config, _median_depth, detect_session, read_session
     from calib.uncertainty import grid_pixels
     from capture_pipeline.engine.testing import DirFolder
     from fixtures.assets import speech_wav
@@ -372,13 +373,15 @@ def main(data: Path | None = None) -> dict:
         result["ours_l2"] = {"note": "our bundle adjustment with the Huber loss off (L2), started from ours",
                              "cost_px2": float(np.sum(sol_l2.ba.residuals ** 2)), "iterations": sol_l2.ba.iterations,
                              "ba_seconds": sol_l2.ba.seconds}
-        others = {"ours": vec(sol.ba.K, sol.ba.dist), "ours_l2": vec(sol_l2.ba.K, sol_l2.ba.dist), "chained": vec(Kc, dc)}
+        others = {"ours": vec(sol.ba.K, sol.ba.dist), "ours_l2": vec(sol_l2.ba.K, sol_l2.ba.dist),
+                  "chained": vec(Kc, dc)}
         mres = run_mrcal(dets, spec, size, Kc, dc, ec, board_w, depth, grid, others)
         modes = mres["modes"]
         n_huber = int((np.linalg.norm(sol.ba.residuals, axis=1) > cfg.huber_px).sum())
         result["ours"]["corners_beyond_huber_knee"] = n_huber
         notes = {"plain": "mrcal.optimize without outlier rejection or regularisation: the same least-squares "
-                          f"problem as ours (our Huber knee {cfg.huber_px:g} px acts on {n_huber} of {n_corners} corners)",
+                          f"problem as ours (our Huber knee {cfg.huber_px:g} px acts on {n_huber} of "
+                          f"{n_corners} corners)",
                  "default": "mrcal.optimize with its defaults (outlier rejection, regularisation)"}
         for mode, key in (("plain", "mrcal_plain"), ("default", "mrcal")):
             mr = modes[mode]
@@ -392,7 +395,8 @@ def main(data: Path | None = None) -> dict:
             for name, cm in mr["compare"].items():
                 r = cm["ratio"]
                 result[key][f"{name}_vs"] = {
-                    "diff_px_rms_max": max(cm["diff_px_rms"]), "diff_px_rms_median": float(np.median(cm["diff_px_rms"])),
+                    "diff_px_rms_max": max(cm["diff_px_rms"]),
+                    "diff_px_rms_median": float(np.median(cm["diff_px_rms"])),
                     "ratio_to_uncertainty_max": max(r), "ratio_to_uncertainty_median": float(np.median(r)),
                     "ratio_to_uncertainty_per_camera": [round(v, 4) for v in r],
                     "cameras_within_uncertainty": int(sum(v <= 1.0 for v in r)),
@@ -423,7 +427,8 @@ def main(data: Path | None = None) -> dict:
             "corners move them), so it is not comparable with the rms-stdev uncertainty")
         e_mr = _errors(_rig(ids, size, mr["K"], mr["dist"], mr["extr"]), gt)
         from calib.uncertainty import projection_uncertainty_frames
-        ours_u = [float(np.sqrt(np.mean(projection_uncertainty_frames(sol.ba, c, size, depth[c], *cfg.uncertainty_grid) ** 2)))
+        ours_u = [float(np.sqrt(np.mean(
+                      projection_uncertainty_frames(sol.ba, c, size, depth[c], *cfg.uncertainty_grid) ** 2)))
                   for c in sorted(dets)]
         result["ours"]["uncertainty_px_rms_max"] = max(ours_u)
         result["ratios_mrcal_over_ours"] = {k: e_mr[k] / max(e_ours[k], 1e-12)

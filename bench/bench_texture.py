@@ -48,8 +48,8 @@ CACHE = ROOT / ".cache" / "bench_texture"
 def make_inputs(n_cams: int, image_scale: float, tex_size: int, seed: int = 0) -> Path:
     """Render (once) and write capture/, rig/, meshes/ and gt.npz for a texture_scene."""
     from capture_pipeline.exchange.images import write_png
-    from capture_pipeline.imaging.colour import to_srgb8
     from capture_pipeline.exchange.mesh import write_obj
+    from capture_pipeline.imaging.colour import to_srgb8
 
     key = f"v1-c{n_cams}-s{image_scale}-t{tex_size}-seed{seed}"
     out = CACHE / key
@@ -162,7 +162,6 @@ def run_open3d(d: Path, tex_size: int) -> tuple[np.ndarray, dict]:
         Ts.append(o3d.core.Tensor(E))
     prep = time.perf_counter() - t0
     from capture_pipeline.exchange.mesh import read_obj
-
     from fixtures.head import load_ict
 
     m = read_obj((d / "meshes" / "000000.obj").read_bytes(), "000000.obj")
@@ -186,9 +185,9 @@ def run_open3d(d: Path, tex_size: int) -> tuple[np.ndarray, dict]:
 
 
 def bench_peer(store_dir: Path) -> dict:
+    from capture_pipeline.engine.testing import run_stage
     from capture_pipeline.exchange.images import decode_image
     from capture_pipeline.store import Store
-    from capture_pipeline.engine.testing import run_stage
 
     R = 1024
     d = make_inputs(8, 0.25, R)
@@ -225,7 +224,8 @@ def bench_peer(store_dir: Path) -> dict:
         "stage": {"seconds_end_to_end": round(ours, 3), "first_run_seconds": round(first, 3),
                   "texel_map_build_s": round(texel_map_s, 3),
                   "texel_map_read_s": round(tim.get("texel_map", 0.0), 3),
-                  "split_s": {k: tim[k] for k in ("decode", "visibility", "sampling", "blending", "encode") if k in tim},
+                  "split_s": {k: tim[k] for k in ("decode", "visibility", "sampling", "blending", "encode")
+                              if k in tim},
                   "decode_threads_busy_s": round(tim.get("decode_threads", 0.0), 3),
                   **m_ours},
         "open3d": {**o3d_t, **m_o3d, "note": "eyeball triangles removed (their UVs overlap the face tile)"},
@@ -276,9 +276,9 @@ SCALE_RUNS = 3
 
 
 def bench_scale(store_dir: Path) -> dict:
+    from capture_pipeline.engine.testing import run_stage
     from capture_pipeline.exchange.mesh import read_obj
     from capture_pipeline.store import Store
-    from capture_pipeline.engine.testing import run_stage
     from stages.texture import Config
     from stages.texture.frame import texel_maps
 

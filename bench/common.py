@@ -22,7 +22,7 @@ def machine() -> dict:
     cpu = ""
     try:
         with open("/proc/cpuinfo") as f:
-            cpu = next((l.split(":", 1)[1].strip() for l in f if l.startswith("model name")), "")
+            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
     except OSError:
         pass
     return {"cpus": os.cpu_count(), "cpu": cpu, "mem_mib": mem, "python": platform.python_version(),

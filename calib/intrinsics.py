@@ -109,7 +109,8 @@ def calibrate_intrinsics(objects: list[np.ndarray], images: list[np.ndarray], im
             break
         for i, e in zip(idx, med_view):
             if e > limit:
-                rejected[i] = f"median corner error {e:.2f} px > {limit:.2f} px ({outlier_factor:g} x the camera's median)"
+                rejected[i] = (f"median corner error {e:.2f} px > {limit:.2f} px "
+                               f"({outlier_factor:g} x the camera's median)")
         idx = [i for i in idx if i not in rejected]
     if idx != fit_idx:  # the last round rejected views: the poses returned are of a fit without them
         rms, K, dist, rv, tv, errs = fit(idx)

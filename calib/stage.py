@@ -21,22 +21,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capture_pipeline import thresholds as TH
-from capture_pipeline.errors import InputError
-from capture_pipeline.exchange import rig as rigio
-from capture_pipeline.exchange.images import decode_image
-from capture_pipeline.engine.registry import register
-from capture_pipeline.engine.stage import Raw, Result, Stage, field_doc
-from capture_pipeline.imaging.colour import srgb_encode, to_linear
-
 from calib import colour as col
 from calib import report as rep
 from calib.intrinsics import MODELS
 from calib.solve import CameraFailed, DisconnectedCameras, RigSolution, solve_rig
 from calib.targets import BoardSpec, detect
 from calib.uncertainty import projection_difference_implied, projection_uncertainty_frames
+from capture_pipeline import thresholds as TH
+from capture_pipeline.engine.registry import register
+from capture_pipeline.engine.stage import Raw, Result, Stage, field_doc
+from capture_pipeline.errors import InputError
+from capture_pipeline.exchange import rig as rigio
+from capture_pipeline.exchange.images import decode_image
+from capture_pipeline.imaging.colour import srgb_encode, to_linear
 
-VERSION = "4"  # 4: batched BA (same optimum to 1e-11 relative), refit after a last-round view rejection; 3: rig in the session's world frame when session.json has one
+# VERSION 4: batched BA (same optimum to 1e-11 relative), refit after a last-round view rejection;
+# 3: rig in the session's world frame when session.json has one
+VERSION = "4"
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")
 
 
@@ -45,11 +46,16 @@ class Config:
     distortion_model: str = field_doc("k1k2p1p2k3", "free distortion terms: " + ", ".join(MODELS))
     min_corners: int = field_doc(8, "ChArUco detections with fewer corners are rejected")
     subpix_half_window: int = field_doc(11, "cornerSubPix half window (px), capped at 0.4 x corner spacing")
-    homography_tol: float = field_doc(0.12, "reject a detection whose board->image homography RMS exceeds this fraction of a square")
-    marker_tol: float = field_doc(0.035, "reject when marker corners miss the corners' homography by this fraction of a square (wrong square/marker size; right specs give <= 0.024, 45 mm squares on a 40/30 mm board 0.05)")
-    view_outlier_factor: float = field_doc(3.0, "drop a board view whose RMS exceeds this x the camera's median view RMS")
+    homography_tol: float = field_doc(0.12, "reject a detection whose board->image homography RMS exceeds this "
+                                            "fraction of a square")
+    marker_tol: float = field_doc(0.035, "reject when marker corners miss the corners' homography by this fraction "
+                                         "of a square (wrong square/marker size; right specs give <= 0.024, 45 mm "
+                                         "squares on a 40/30 mm board 0.05)")
+    view_outlier_factor: float = field_doc(3.0, "drop a board view whose RMS exceeds this x the camera's median "
+                                                "view RMS")
     huber_px: float = field_doc(1.0, "Huber loss knee of the bundle adjustment (px)")
-    outlier_px: float = field_doc(5.0, "corners further than this (and 5 robust sigmas) are dropped after the first solve")
+    outlier_px: float = field_doc(5.0, "corners further than this (and 5 robust sigmas) are dropped after the "
+                                       "first solve")
     min_views: int = field_doc(4, "minimum usable board views per camera")
     cross_validate: bool = field_doc(True, "recalibrate on two halves of the board poses and compare projections")
     colour_affine: bool = field_doc(True, "colour correction with an offset column (3x4) instead of 3x3")
@@ -154,7 +160,8 @@ def detect_session(folder, session: dict, config: Config):
         files = _images_of(folder, "charuco", cam)
         counts[cam] = len(files)
         if not files:
-            raise InputError(f"camera {cam}: never sees the board (no images under charuco/{cam}/ in {folder.location})")
+            raise InputError(f"camera {cam}: never sees the board (no images under charuco/{cam}/ in "
+                             f"{folder.location})")
         dets[ci] = {}
         jobs += [(ci, cam, pose, rel) for pose, rel in sorted(files.items())]
 
@@ -217,7 +224,8 @@ def calibrate_session(folder, config: Config):
                         min_views=config.min_views)
     except DisconnectedCameras as exc:
         raise InputError(f"cameras {', '.join(cams[c] for c in exc.cams)} share no board pose with the rest of the "
-                         f"rig (connected to {cams[0]}); capture poses that they and a connected camera both see") from None
+                         f"rig (connected to {cams[0]}); capture poses that they and a connected camera both "
+                         "see") from None
     except CameraFailed as exc:
         raise InputError(f"camera {cams[exc.cam]}: intrinsics failed: {exc.why}") from None
     for c, p, why in sol.rejected:
@@ -373,7 +381,8 @@ def _members(r: Result, rig: dict, sol: RigSolution, ex: dict, config: Config) -
                "spanning_tree": {cams[c]: (cams[int(p)] if p >= 0 else None) for c, p in enumerate(sol.parent)},
                "shared_poses": sol.W.tolist(), "ba_iterations": sol.ba.iterations,
                "sigma_px": float(np.sqrt(sol.ba.sigma2)),
-               "intrinsics_std": {cams[c]: np.sqrt(np.maximum(np.diag(sol.ba.cov_intr[c]), 0)).tolist() for c in sol.ba.K}}
+               "intrinsics_std": {cams[c]: np.sqrt(np.maximum(np.diag(sol.ba.cov_intr[c]), 0)).tolist()
+                                  for c in sol.ba.K}}
     r.json("calibration.json", details)
     return used
 
@@ -392,7 +401,8 @@ def _metrics(r: Result, rig: dict, sol: RigSolution, ex: dict, used: dict) -> tu
     if ex["cross"] is not None:
         cv = [float(np.sqrt(np.mean(ex["cross"][c] ** 2))) for c in range(len(cams))]
         r.metric("crossval_px_max", max(cv), threshold=TH.CALIB_CROSSVAL_MAX_PX, unit="px",
-                 label="worst camera cross-validation difference (two halves of the board poses, implied rotation fitted)", headline=True)
+                 label="worst camera cross-validation difference (two halves of the board poses, implied "
+                       "rotation fitted)", headline=True)
     else:
         cv = [None] * len(cams)
         r.metric("crossval_px_max", "n/a", label="cross-validation skipped (too few poses per half)")
@@ -410,12 +420,14 @@ def _metrics(r: Result, rig: dict, sol: RigSolution, ex: dict, used: dict) -> tu
     colour = ex["colour"]
     if colour["after"]:
         da = [float(np.mean(colour["de_after"][c])) for c in colour["after"]]
-        r.metric("delta_e_after_max", max(da), threshold=TH.CALIB_DE_REFERENCE_MAX, label="worst camera mean CIEDE2000 to the chart after correction", headline=True)
+        r.metric("delta_e_after_max", max(da), threshold=TH.CALIB_DE_REFERENCE_MAX,
+                 label="worst camera mean CIEDE2000 to the chart after correction", headline=True)
         if colour["between_max"] is not None:
             r.metric("delta_e_between_max", colour["between_max"], threshold=TH.CALIB_DE_BETWEEN_MAX,
                      label="worst camera pair mean CIEDE2000 after correction", headline=True)
     if colour["missing"]:
-        r.metric("colour_missing", len(colour["missing"]), threshold=0, label="cameras without a chart image (identity colour matrix)")
+        r.metric("colour_missing", len(colour["missing"]), threshold=0,
+                 label="cameras without a chart image (identity colour matrix)")
     return rms, unc, cv
 
 

@@ -1,6 +1,7 @@
 """The one place numba is configured: import ``njit``, ``prange`` from here.
 
-Error model: numpy's (see :func:`njit`).  Threading layer: OpenMP first (safe when two threads of one process launch kernels),
+Error model: numpy's (see :func:`njit`).  Threading layer: OpenMP first (safe when two threads of one \
+process launch kernels),
 then the built-in work queue; TBB last, because the TBB that other wheels bring along is
 often older than numba accepts and it warns at every first launch.  Kernels write each
 output element from exactly one iteration, so results do not depend on the layer or the

@@ -210,7 +210,8 @@ def read_colmap_text(cameras_txt: bytes, images_txt: bytes, where: str = "colmap
             cam_id = int(f[8])
             name = " ".join(f[9:])
         except (IndexError, ValueError):
-            raise InputError(f"{where}/images.txt line {k + 1}: expected 'ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'") from None
+            raise InputError(f"{where}/images.txt line {k + 1}: "
+                             "expected 'ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'") from None
         if cam_id not in intr:
             raise InputError(f"{where}/images.txt line {k + 1}: camera id {cam_id} is not in cameras.txt")
         label = name.rsplit(".", 1)[0] if "." in name.rsplit("/", 1)[-1] else name
@@ -357,8 +358,10 @@ def read_metashape_xml(data: bytes, where: str = "cameras.xml", units_mm: float 
     S = np.eye(4)
     ct = chunk.find("transform")
     if ct is not None:
-        Rc = np.eye(3) if ct.find("rotation") is None else _floats(ct.find("rotation"), 9, f"{where}: chunk rotation").reshape(3, 3)
-        tc = np.zeros(3) if ct.find("translation") is None else _floats(ct.find("translation"), 3, f"{where}: chunk translation")
+        Rc = (np.eye(3) if ct.find("rotation") is None
+              else _floats(ct.find("rotation"), 9, f"{where}: chunk rotation").reshape(3, 3))
+        tc = (np.zeros(3) if ct.find("translation") is None
+              else _floats(ct.find("translation"), 3, f"{where}: chunk translation"))
         sc = 1.0 if ct.find("scale") is None else float(ct.find("scale").text)
         S[:3, :3] = sc * Rc
         S[:3, 3] = tc

@@ -27,10 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capture_pipeline.errors import ConfigError, InputError
-from capture_pipeline.exchange import rig as rigio
 from capture_pipeline.engine.registry import register
 from capture_pipeline.engine.stage import Raw, Result, Stage, field_doc
+from capture_pipeline.errors import ConfigError, InputError
+from capture_pipeline.exchange import rig as rigio
 
 VERSION = "1"
 FORMATS = ("auto", "rig_json", "colmap", "metashape")
@@ -87,7 +87,8 @@ def correction_from_response(response, where: str) -> list:
         b = float(response.get("black_level", 0.0))
         A = np.linalg.inv(np.diag(g) @ M)
     except (KeyError, TypeError, ValueError, AttributeError, np.linalg.LinAlgError) as exc:
-        raise InputError(f"{where}: 'colour' must be {{matrix 3x3 invertible, gains [3], black_level}} ({exc})") from None
+        raise InputError(f"{where}: 'colour' must be {{matrix 3x3 invertible, gains [3], black_level}} "
+                         f"({exc})") from None
     return np.c_[A, -A @ np.full(3, b)].tolist()
 
 
@@ -179,4 +180,5 @@ def run(inputs, config: Config) -> Result:
 
 STAGE = register(Stage(name="import_rig", level="rig", inputs=(Raw("rig_dir"),), config=Config,
                        version=VERSION, run=run, module=__name__,
-                       doc="an existing rig (rig.json, COLMAP text model or Metashape cameras.xml) as the rig artifact"))
+                       doc="an existing rig (rig.json, COLMAP text model or Metashape cameras.xml) as the rig "
+                           "artifact"))

@@ -13,7 +13,6 @@ from calib.evaluate import rig_errors, summary
 from calib.solve import DisconnectedCameras, solve_rig
 from calib.targets import BoardSpec
 from capture_pipeline.exchange.rig import camera_entry
-
 from tests.calib.simrig import make_observations, make_rig
 
 SPEC = BoardSpec("charuco", 10, 8, 25.0, 18.0)
@@ -80,7 +79,8 @@ def test_jacobian_matches_finite_differences():
         xp, xm = x.copy(), x.copy()
         xp[k] += h
         xm[k] -= h
-        fd = (B._evaluate(L, xp, obs, False)[0] - B._evaluate(L, xm, obs, False)[0]).transpose(0, 2, 1)[obs.valid].ravel() / (2 * h)
+        fd = ((B._evaluate(L, xp, obs, False)[0] - B._evaluate(L, xm, obs, False)[0])
+              .transpose(0, 2, 1)[obs.valid].ravel() / (2 * h))
         assert np.abs(J[:, k] - fd).max() <= 1e-4 * max(1.0, np.abs(fd).max()), k
     w = rng.uniform(0.2, 1.0, obs.N)
     A, Bm, Dd, g = B._normal(L, obs, rpad, Jpad, w)

@@ -82,7 +82,8 @@ def test_published_focal_is_pulled_up_by_left02():
         recipe.append(c.reshape(-1, 2))
     o32 = [o.astype(np.float32) for o in objs]
     rms, K, _, _, _, _, _, per_view = cv2.calibrateCameraExtended(
-        o32, [r.astype(np.float32) for r in recipe], (640, 480), np.eye(3), np.zeros(5), flags=cv2.CALIB_FIX_ASPECT_RATIO)
+        o32, [r.astype(np.float32) for r in recipe], (640, 480), np.eye(3), np.zeros(5),
+        flags=cv2.CALIB_FIX_ASPECT_RATIO)
     K_pub, _ = published_left()
     assert K[0, 0] == pytest.approx(K_pub[0, 0], rel=1e-4)
     i02 = [f.name for f in files].index("left02.jpg")
@@ -105,12 +106,12 @@ def test_stereo_rig_matches_stereo_calibrate(tmp_path):
     assert poses == sorted(ex["dets"][1]) and len(poses) == 13
     L = [ex["dets"][0][p][1].astype(np.float32) for p in poses]
     R = [ex["dets"][1][p][1].astype(np.float32) for p in poses]
-    O = [obj] * len(poses)
-    _, K1, d1, _, _ = cv2.calibrateCamera(O, L, (640, 480), None, None)
-    _, K2, d2, _, _ = cv2.calibrateCamera(O, R, (640, 480), None, None)
+    objs = [obj] * len(poses)
+    _, K1, d1, _, _ = cv2.calibrateCamera(objs, L, (640, 480), None, None)
+    _, K2, d2, _, _ = cv2.calibrateCamera(objs, R, (640, 480), None, None)
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-    _, *_, Rs, Ts, _, _ = cv2.stereoCalibrate(O, L, R, K1, d1, K2, d2, (640, 480),
-                                              flags=cv2.CALIB_USE_INTRINSIC_GUESS, criteria=crit)
+    _, *_, Rs, Ts, _, _ = cv2.stereoCalibrate(objs, L, R, K1, d1, K2, d2, (640, 480),
+                                                 flags=cv2.CALIB_USE_INTRINSIC_GUESS, criteria=crit)
     Rr = np.array(rig["cameras"]["right"]["R"])
     tr = np.array(rig["cameras"]["right"]["t"])
     assert np.allclose(rig["cameras"]["left"]["R"], np.eye(3)) and np.allclose(rig["cameras"]["left"]["t"], 0)
@@ -130,7 +131,8 @@ def test_stereo_stage_result_exports(tmp_path):
     np.testing.assert_allclose(back["cameras"]["right"]["t"], rig["cameras"]["right"]["t"], atol=1e-9)
     assert {"opencv/left.yml", "opencv/right.yml", "metashape/cameras.xml", "calibration.json"} <= set(m)
     assert r.metrics["rms_px_max"].ok and r.metrics["colour_missing"].value == 2
-    assert {"residual_histogram", "residual_vectors", "coverage", "uncertainty", "rig_3d", "camera_graph"} <= set(r.figures)
+    assert {"residual_histogram", "residual_vectors", "coverage", "uncertainty", "rig_3d",
+            "camera_graph"} <= set(r.figures)
 
 
 def test_charuco_shot_gives_all_24_corners():

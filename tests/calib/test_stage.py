@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 
 from calib.stage import Config, run
-from capture_pipeline.errors import InputError
 from capture_pipeline.engine.testing import DirFolder
-
+from capture_pipeline.errors import InputError
 from tests.calib.test_realdata import make_session
 
 FAST = Config(cross_validate=False)
@@ -45,7 +44,8 @@ def test_camera_whose_images_show_no_board(tmp_path):
 def test_wrong_board_spec_names_cameras_and_spec(tmp_path):
     sess = make_session(tmp_path)
     _edit_session(sess, board={"type": "chessboard", "squares_x": 12, "squares_y": 7, "square_mm": 25.0})
-    with pytest.raises(InputError, match=r"cameras left, right: the board was not detected in any image; check the board spec"):
+    with pytest.raises(InputError, match=r"cameras left, right: the board was not detected in any image; "
+                                         r"check the board spec"):
         run({"session": DirFolder(sess)}, FAST)
 
 
@@ -67,7 +67,8 @@ def test_unreadable_image_names_camera_and_file(tmp_path):
 def test_wrong_image_size_is_reported(tmp_path):
     sess = make_session(tmp_path)
     _edit_session(sess, resolution=[1280, 960])
-    with pytest.raises(InputError, match=r"camera left: charuco/left/000000.jpg is 640x480, session.json says 1280x960"):
+    with pytest.raises(InputError, match=r"camera left: charuco/left/000000.jpg is 640x480, "
+                                         r"session.json says 1280x960"):
         run({"session": DirFolder(sess)}, FAST)
 
 

@@ -149,7 +149,8 @@ def test_damaged_files_are_input_errors():
     bad_ft = b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", z) + _chunk(b"IEND", b"")
     with pytest.raises(InputError, match="cam03.png: PNG row 4 has an invalid filter type"):
         decode_png(bad_ft, "cam03.png")
-    short = b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", z[:-9] + zlib.compress(b"")[-4:]) + _chunk(b"IEND", b"")
+    short = (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", z[:-9] + zlib.compress(b"")[-4:])
+             + _chunk(b"IEND", b""))
     with pytest.raises(InputError, match="cam03.png: PNG image data is damaged"):
         decode_png(short, "cam03.png")
     with pytest.raises(InputError, match="cam03.png: not a PNG file"):

@@ -5,7 +5,8 @@ throw-away profile, reads its websocket endpoint from ``<profile>/DevToolsActive
 and, per :meth:`Browser.check`, opens a tab, loads a ``file://`` URL, waits for the load
 event and reports what went wrong: console errors and assertions, uncaught exceptions,
 browser log errors (e.g. ``Failed to load resource``), failed or non-local network
-requests, JavaScript dialogs (dismissed at once) and images that did not decode.  The websocket client is tornado's (installed
+requests, JavaScript dialogs (dismissed at once) and images that did not decode.  The websocket client is \
+tornado's (installed
 with dask.distributed), so nothing extra is needed.
 """
 

@@ -53,9 +53,14 @@ def test_frame_level_inside_the_mesh_box_gives_the_whole_frame_bytes(monkeypatch
     imgs = {c.id: to_srgb8(render(sc, c)) for c in sc.cams}
     cfg = Config(resolution=512, geometry_resolution=256)
     mesh = tex.FrameMesh(sc.vertices, sc.faces, sc.uvs, sc.face_uvs)
-    table = lambda dt: decode_table(dt, "srgb")
-    run = lambda: tex.texture_frame(mesh, tex.frame_views(sc.vertices, sc.cams, imgs.get, cfg,
-                                                          decode_table=table), cfg)
+
+    def table(dt):
+        return decode_table(dt, "srgb")
+
+    def run():
+        return tex.texture_frame(mesh, tex.frame_views(sc.vertices, sc.cams, imgs.get, cfg,
+                                                       decode_table=table), cfg)
+
     boxes = [tex._roi(sc.vertices, c, cfg.band_level) for c in sc.cams]
     assert all((x1 - x0) * (y1 - y0) < 0.9 * c.size[0] * c.size[1]
                for (x0, y0, x1, y1), c in zip(boxes, sc.cams))
@@ -83,7 +88,10 @@ def test_texture_frame_channel_order_and_in_place_reads_give_the_same_bytes():
     rgb = {c.id: to_srgb8(render(sc, c)) for c in sc.cams}
     bgr = {k: np.ascontiguousarray(v[:, :, ::-1]) for k, v in rgb.items()}
     cfg = Config(resolution=512)
-    table = lambda dt: decode_table(dt, "srgb")
+
+    def table(dt):
+        return decode_table(dt, "srgb")
+
     into = []
 
     def read_into(cid, out=None):
@@ -94,8 +102,11 @@ def test_texture_frame_channel_order_and_in_place_reads_give_the_same_bytes():
         return out
 
     mesh = tex.FrameMesh(sc.vertices, sc.faces, sc.uvs, sc.face_uvs)
-    run = lambda read, **kw: tex.texture_frame(
-        mesh, tex.frame_views(sc.vertices, sc.cams, read, cfg, decode_table=table, **kw), cfg).planes
+
+    def run(read, **kw):
+        return tex.texture_frame(
+            mesh, tex.frame_views(sc.vertices, sc.cams, read, cfg, decode_table=table, **kw), cfg).planes
+
     a = run(rgb.get)
     b = run(bgr.get, bgr=True)
     assert (a[3] > 0).mean() > 0.2

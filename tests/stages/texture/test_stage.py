@@ -26,13 +26,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from capture_pipeline.engine.testing import run_stage
 from capture_pipeline.errors import ConfigError, InputError
 from capture_pipeline.exchange.images import decode_image, read_exr
 from capture_pipeline.imaging.metrics import masked_psnr, masked_ssim
 from capture_pipeline.store import Store
-from capture_pipeline.engine.testing import run_stage
-from capture_pipeline.thresholds import (TEXTURE_FLICKER_RATIO_MAX, TEXTURE_MIN_PSNR_DB,
-                                         TEXTURE_MIN_SSIM, TEXTURE_SEAM_RATIO_MAX)
+from capture_pipeline.thresholds import (
+    TEXTURE_FLICKER_RATIO_MAX,
+    TEXTURE_MIN_PSNR_DB,
+    TEXTURE_MIN_SSIM,
+    TEXTURE_SEAM_RATIO_MAX,
+)
 from tests.conftest import ROOT, store_snapshot
 
 RES = 512
@@ -198,7 +202,8 @@ def test_rig_capture_resolution_mismatch(gt_run, tmp_path):
     def squash(rig):
         rig["cameras"]["cam03"]["image_size"] = [512, 512]
     rig = _rig_copy(root, tmp_path, squash)
-    with pytest.raises(InputError, match=r"camera cam03: capture resolution 512x375 is not a scaled copy of the rig's 512x512"):
+    with pytest.raises(InputError, match=r"camera cam03: capture resolution 512x375 is not a scaled copy of "
+                                         r"the rig's 512x512"):
         run_stage("texture", _raws(root, rig_dir=rig), store, overrides=OV)
 
 
@@ -343,8 +348,8 @@ def test_geometry_grid_rule():
 def test_preview_marks_unseen_texels_and_background():
     """preview_png: seen island texels are the sRGB of their colour (to_srgb8's codes, at
     most one off), unobserved island texels (alpha 0) magenta, background black."""
-    from capture_pipeline.imaging.colour import to_srgb8
     from capture_pipeline.exchange.png import decode_png
+    from capture_pipeline.imaging.colour import to_srgb8
     from stages.texture.encode import preview_png
 
     rng = np.random.default_rng(4)
@@ -365,8 +370,8 @@ def test_preview_marks_unseen_texels_and_background():
 def test_full_size_preview_from_half_planes():
     """preview_png_full (half planes at their own size, one table lookup per value) gives
     to_srgb8's codes exactly, with the same unseen and background marks."""
-    from capture_pipeline.imaging.colour import to_srgb8
     from capture_pipeline.exchange.png import decode_png
+    from capture_pipeline.imaging.colour import to_srgb8
     from stages.texture.encode import preview_png_full
 
     rng = np.random.default_rng(7)
