@@ -1,6 +1,7 @@
 """The compiled per-view pass (stages.texture.kernels) against the numpy functions
 it fuses (camera.project32, visibility.point_visibility, the weight formula: view_weight
-here) and top_views against a stable argsort (top_k here), on the two-square scene of test_visibility (a depth test with a
+here) and top_views against a stable argsort (top_k here), on the two-square scene of \
+test_visibility (a depth test with a
 closed-form answer) seen by a distorted camera."""
 
 from __future__ import annotations
