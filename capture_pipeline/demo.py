@@ -21,7 +21,7 @@ DEMO_STAGES = {"texture": {"resolution": 1024, "geometry_resolution": 1024}}
 
 def _progress_lines(every_s: float = 5.0):
     """A ``progress(step, done, total)`` callback that logs a line at most every few seconds."""
-    import time  # noqa: PLC0415
+    import time
 
     last = {"t": 0.0, "step": None}
 
@@ -46,17 +46,16 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
 
-    from fixtures.assets import speech_wav  # noqa: PLC0415
-    from fixtures.cache import cached_synth  # noqa: PLC0415
-
-    from capture_pipeline.engine import registry  # noqa: PLC0415
-    from capture_pipeline.engine import workspace as wsmod  # noqa: PLC0415
-    from capture_pipeline.errors import PipelineError  # noqa: PLC0415
-    from capture_pipeline.engine.events import EventLog  # noqa: PLC0415
-    from capture_pipeline.engine.executors import make_executor  # noqa: PLC0415
-    from capture_pipeline.report.html import Site, render_site  # noqa: PLC0415
-    from capture_pipeline.report.data import pages_from_status  # noqa: PLC0415
-    from capture_pipeline.engine.runner import Runner  # noqa: PLC0415
+    from capture_pipeline.engine import registry
+    from capture_pipeline.engine import workspace as wsmod
+    from capture_pipeline.engine.events import EventLog
+    from capture_pipeline.engine.executors import make_executor
+    from capture_pipeline.engine.runner import Runner
+    from capture_pipeline.errors import PipelineError
+    from capture_pipeline.report.data import pages_from_status
+    from capture_pipeline.report.html import Site, render_site
+    from fixtures.assets import speech_wav
+    from fixtures.cache import cached_synth
 
     out = Path(args.out).absolute()
     params = dict(DEMO_SYNTH, frames=args.frames, scale=args.scale, cameras=args.cameras,

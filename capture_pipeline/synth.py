@@ -31,7 +31,7 @@ def synth(out: Path, frames: int = typer.Option(60, help="frames to render"),
                                           help="board views per camera in the calibration session "
                                                "(0: shared poses only; 80: what pins down the lens edges)")):
     """Render a synthetic LightStage capture, its calibration session and ground truth."""
-    from fixtures.synth import synthesize  # noqa: PLC0415
+    from fixtures.synth import synthesize
 
     summary = synthesize(out, frames=frames, scale=scale, cameras=cameras, seed=seed, audio=audio,
                          texture_size=texture_size, specular=specular, vignetting=vignetting,

@@ -47,7 +47,7 @@ _TOPOLOGY_TEXT: dict[bytes, str] = {}
 
 
 def _topology_text(t: np.ndarray, ft: np.ndarray, f: np.ndarray) -> str:
-    import hashlib  # noqa: PLC0415
+    import hashlib
 
     h = hashlib.blake2b(digest_size=20)
     for a in (t, ft, f):

@@ -117,7 +117,7 @@ def decode_png(data: bytes, name: str = "<bytes>", bgr: bool = False,
     """Decode a PNG (module docstring) into ``out`` when it has the image's shape and
     dtype (C-contiguous ``(H, W)`` or ``(H, W, C)``), else into a new array; None for the
     kinds of PNG left to OpenCV.  Damaged files raise :class:`InputError`."""
-    import deflate  # noqa: PLC0415
+    import deflate
 
     w, h, bd, ct, il = png_header(data, name)
     if ct not in _CHANNELS or bd not in (8, 16) or il != 0:
@@ -166,7 +166,7 @@ def encode_png_up(arr: np.ndarray, level: int = 1) -> bytes:
     deflated by libdeflate at ``level`` (1..12).  For per-frame previews: 3x faster than
     libpng's adaptive filters at zlib level 1, and smaller on photographs (1.25 MB
     against 1.33 MB for the 8K bench's 1024x1024 preview).  Deterministic, no metadata."""
-    import deflate  # noqa: PLC0415
+    import deflate
 
     a = np.asarray(arr)
     if a.dtype not in (np.uint8, np.uint16) or not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] in (3, 4))):

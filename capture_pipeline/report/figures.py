@@ -21,10 +21,10 @@ class _LazyPyplot:
 
     def __getattr__(self, name):
         if _LazyPyplot._mod is None:
-            import matplotlib  # noqa: PLC0415
+            import matplotlib
 
             matplotlib.use("Agg")
-            import matplotlib.pyplot as mpl_plt  # noqa: PLC0415
+            import matplotlib.pyplot as mpl_plt
 
             _LazyPyplot._mod = mpl_plt
         return getattr(_LazyPyplot._mod, name)

@@ -30,9 +30,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from capture_pipeline.engine import progress
-from capture_pipeline.errors import InputError
 from capture_pipeline.engine.registry import register
 from capture_pipeline.engine.stage import Chunked, Raw, Result, Stage, field_doc
+from capture_pipeline.errors import InputError
 from capture_pipeline.thresholds import AUDIO_SYNC_TOLERANCE_FRAMES, CHUNK_FRAMES
 
 VERSION = "1"
@@ -182,7 +182,7 @@ def _check_header(data: bytes, rel: str, cam: str, frame: int, w: int, h: int) -
 
 
 def _check_frame(raw, rel: str, cam: str, frame: int, L: Layout, cfg: Config):
-    from capture_pipeline.exchange.images import decode_image  # noqa: PLC0415
+    from capture_pipeline.exchange.images import decode_image
 
     data = raw.read_bytes(rel)
     _check_header(data, rel, cam, frame, L.width, L.height)
@@ -238,7 +238,7 @@ def run_chunk(inputs, cfg: Config, frames: range) -> Result:
 
 
 def _check_video(raw, rel: str, cam: str, L: Layout, cfg: Config) -> None:
-    from capture_pipeline.schemas.capture import decode_video_bytes  # noqa: PLC0415
+    from capture_pipeline.schemas.capture import decode_video_bytes
 
     frames = decode_video_bytes(raw.read_bytes(rel), f"camera {cam} ({rel})")
     expect = L.n_frames - len(L.dropped[cam])
@@ -250,7 +250,7 @@ def _check_video(raw, rel: str, cam: str, L: Layout, cfg: Config) -> None:
 
 
 def _audio(raw, L: Layout, cfg: Config):
-    from capture_pipeline.exchange.audio import read_wav  # noqa: PLC0415
+    from capture_pipeline.exchange.audio import read_wav
 
     a = L.meta.get("audio", {}) or {}
     rel = a.get("file", "audio.wav") if isinstance(a, dict) else "audio.wav"
@@ -275,7 +275,7 @@ def _audio(raw, L: Layout, cfg: Config):
 
 
 def finalize(inputs, cfg: Config, chunks) -> Result:
-    from capture_pipeline.exchange.audio import to_16k_mono  # noqa: PLC0415
+    from capture_pipeline.exchange.audio import to_16k_mono
 
     raw = inputs["capture"]
     L = layout(raw, cfg)
@@ -325,16 +325,16 @@ def finalize(inputs, cfg: Config, chunks) -> Result:
 
 
 def _contact_sheet(raw, L: Layout, cfg: Config) -> bytes:
-    import cv2  # noqa: PLC0415
+    import cv2
 
-    from capture_pipeline.exchange.images import decode_image, encode_png  # noqa: PLC0415
+    from capture_pipeline.exchange.images import decode_image, encode_png
 
     tw = cfg.thumbnails
     th = max(1, round(tw * L.height / L.width))
     tiles = []
     for cid in L.cameras:
         if L.kind[cid] == "video":
-            from capture_pipeline.schemas.capture import decode_video_bytes  # noqa: PLC0415
+            from capture_pipeline.schemas.capture import decode_video_bytes
 
             img = decode_video_bytes(raw.read_bytes(L.files[cid]), cid)[0]
         else:
@@ -361,12 +361,12 @@ def _contact_sheet(raw, L: Layout, cfg: Config) -> bytes:
 
 
 def _audio_plot(samples: np.ndarray, sr: int, offset: int, L: Layout) -> bytes:
-    import io  # noqa: PLC0415
+    import io
 
-    import matplotlib  # noqa: PLC0415
+    import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
+    import matplotlib.pyplot as plt
 
     mono = samples.mean(axis=1)
     step = max(1, len(mono) // 4000)

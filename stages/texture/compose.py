@@ -78,6 +78,7 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
     use_power = detail_power != one  # (decided once: in the loop LLVM called powf anyway)
     # square tiles of texels: a tile's footprint in each view stays in the caches
     nt = (R + _TILE - 1) // _TILE
+    # loop 1 (parallel): tiles; loops 2-3: the tile's rows and columns of full-grid texels
     for tile in prange(nt * nt):
       r0 = (tile // nt) * _TILE
       c0 = (tile % nt) * _TILE
@@ -92,6 +93,7 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
         for c in range(c0, min(R, c0 + _TILE)):
             if not inside[r, c]:
                 continue
+            # the texel's geometry-grid position: low band and coverage bilinear there
             gx = (np.float32(c) + half) * s - half
             b0, b1, b2 = bilinear3(low, lut, gx, gy)
             x0 = np.floor(gx)
@@ -113,6 +115,7 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
             hd = zero
             wmax = zero
             nk = 0
+            # loop 4: the nearest geometry texel's K best views, their weights bilinear here
             for k in range(K):
                 vs = topi[k, g]
                 if vs < 0:
@@ -124,6 +127,8 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
                 nk += 1
                 wmax = max(wmax, w)
             wmin = max(wmax * min_ratio, np.float32(1e-30))
+            # loop 5: each kept view's band-pass sample (image minus its own low band),
+            # colour-corrected and weighted into the high band
             for k in range(nk):
                 w = wk[k]
                 if w < wmin:
@@ -201,6 +206,9 @@ def _compose(inside, G, low, cover, topi, pxd, wd, images, lut, lowg,
 
 @njit(cache=True, parallel=True)
 def _low_band(wd, pxd, img, lut, M, level_scale, cubic, lnum, lden, keep, lsamp):
+    # one view: per geometry texel it sees (wd (N,) > 0), its Gaussian level ``img`` sampled at
+    # the texel's pixel pxd (N, 2) scaled to the level, colour-corrected by M (3, 4) and added
+    # with weight w to the sums lnum (N, 3) / lden (N,); with ``keep`` the raw sample goes to lsamp
     for i in prange(wd.shape[0]):
         w = wd[i]
         if not w > 0:
@@ -222,6 +230,7 @@ def _low_band(wd, pxd, img, lut, M, level_scale, cubic, lnum, lden, keep, lsamp)
 
 @njit(cache=True, parallel=True)
 def _copy_gutter(texel, src_texel, R, out):
+    # gutter texels (flat index texel[t]) take the planes out (C, R, R) of their source texel
     n = texel.size
     for t in prange(n):
         d = texel[t]

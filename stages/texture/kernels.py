@@ -47,6 +47,8 @@ def _view_pass(P, Nrm, texel, C, Rm, t, K, dist, r2_max, depth, edge, scale, eps
     one = np.float32(1)
     half = np.float32(0.5)
     k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
+    # one geometry texel per iteration: cosine to the camera centre C, world -> camera (Rm, t),
+    # pinhole + distortion to pixels, depth test at the nearest z-buffer pixel, weight
     for j in prange(n):
         i = texel[j]
         X, Y, Z = P[j, 0], P[j, 1], P[j, 2]
@@ -111,7 +113,8 @@ def view_pass(P: np.ndarray, Nrm: np.ndarray, texel: np.ndarray, cam, maps, *, e
     W, H = cam.size
     r2_max = f32((W / cam.K[0, 0]) ** 2 + (H / cam.K[1, 1]) ** 2)
     _view_pass(np.ascontiguousarray(P, f32), np.ascontiguousarray(Nrm, f32),
-               np.ascontiguousarray(texel, np.int32), cam.center.astype(f32), cam.R.astype(f32), cam.t.astype(f32), cam.K.astype(f32),
+               np.ascontiguousarray(texel, np.int32), cam.center.astype(f32), cam.R.astype(f32),
+               cam.t.astype(f32), cam.K.astype(f32),
                np.asarray(cam.dist, f32), r2_max, maps.depth, maps.edge_dist, f32(maps.scale),
                f32(eps_rel), f32(cos_limit), f32(cos_power), f32(2.0 * footprint_power),
                f32(ref_scale), f32(max(fade_px, 1e-6)), f32(cam.focal), w_out, px_out, trust)

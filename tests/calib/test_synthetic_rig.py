@@ -18,8 +18,8 @@ import pytest
 from calib.evaluate import rig_errors, summary
 from calib.stage import Config, run
 from capture_pipeline import thresholds as TH
-from capture_pipeline.errors import InputError
 from capture_pipeline.engine.testing import DirFolder, run_stage
+from capture_pipeline.errors import InputError
 
 #: Issue 4's synthetic rig: 24 cameras, 1/4 of the 4096x3000 sensor, one frame.
 SYNTH = dict(frames=1, scale=0.25, cameras=24, seed=0, texture_size=512, calib_views=80)

@@ -11,8 +11,8 @@ import json
 import numpy as np
 import pytest
 
-from capture_pipeline.errors import InputError
 from capture_pipeline.engine.testing import DirFolder
+from capture_pipeline.errors import InputError
 
 pytestmark = pytest.mark.slow
 

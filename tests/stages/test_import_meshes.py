@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from capture_pipeline.engine.testing import run_stage
 from capture_pipeline.errors import InputError
 from capture_pipeline.exchange.mesh import write_obj
 from capture_pipeline.store import Store
-from capture_pipeline.engine.testing import run_stage
 from tests.conftest import store_snapshot
 
 

@@ -10,7 +10,6 @@ import shutil
 import pytest
 
 from capture_pipeline.report.html import render_single, render_site, slug
-
 from tests.capture_pipeline.report.cdp import Browser, find_chromium
 
 pytestmark = pytest.mark.browser

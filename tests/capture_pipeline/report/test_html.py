@@ -11,9 +11,17 @@ from urllib.parse import unquote, urlsplit
 
 import pytest
 
-from capture_pipeline.report.html import (MAX_TABLE_ROWS, Page, Site, fmt, fmt_size, page_files,
-                                          render_single, render_site, slug)
-
+from capture_pipeline.report.html import (
+    MAX_TABLE_ROWS,
+    Page,
+    Site,
+    fmt,
+    fmt_size,
+    page_files,
+    render_single,
+    render_site,
+    slug,
+)
 from tests.capture_pipeline.report.conftest import ODD_ID, RIG_ARTIFACT, SCRIPT_LABEL, Elements, build_site
 
 

@@ -2,7 +2,7 @@
 
 (The unit tests of the former imaging/blend.py moved to test_colour.py, test_sampling.py,
 test_pyramid.py and tests/stages/texture/test_kernels.py; these frame-level tests belong
-with the texture stage's and can move to tests/stages/texture/.)"""
+with the texture stage's and live in tests/stages/texture/.)"""
 
 from __future__ import annotations
 
