@@ -25,7 +25,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
 from calib.intrinsics import MODELS
 from capture_pipeline.geometry.camera import pinhole_pixels
@@ -234,28 +233,6 @@ def _normal(L: "_Layout", obs: _Obs, res: np.ndarray, J: np.ndarray, w: np.ndarr
     gA = np.zeros(m + 1)
     np.add.at(gA, ix, gc)
     return A[:m, :m], B[:m], Dd, np.r_[gA[:m], gp.ravel()]
-
-
-def _sparse_jacobian(L: "_Layout", obs: _Obs, J: np.ndarray) -> sp.csr_matrix:
-    """:func:`_evaluate`'s Jacobian as the sparse ``(2N, n)`` matrix, rows (corner, u/v)
-    in the order of ``views`` (for checks)."""
-    nf = L.nf
-    Jn = J.transpose(0, 3, 2, 1)[obs.valid]                                 # (N, 2, q)
-    ci = np.broadcast_to(obs.vcam[:, None], obs.valid.shape)[obs.valid]
-    pi = np.broadcast_to(obs.vpose[:, None], obs.valid.shape)[obs.valid]
-    intr0 = np.array([L.intr0[c] for c in L.cams])
-    extr0 = np.array([L.extr0.get(c, -1) for c in L.cams])
-    pose0 = np.array([L.pose0[p] for p in L.poses])
-    rr = np.arange(2 * obs.N).reshape(obs.N, 2)
-    rows, cols, vals = [], [], []
-    for k0, c0, width in ((0, intr0[ci], nf), (nf, extr0[ci], 6), (nf + 6, pose0[pi], 6)):
-        keep = c0 >= 0
-        rows.append(np.repeat(rr[keep][:, :, None], width, axis=2).ravel())
-        cols.append(np.broadcast_to((c0[keep][:, None] + np.arange(width))[:, None, :],
-                                    (int(keep.sum()), 2, width)).ravel())
-        vals.append(Jn[keep][:, :, k0:k0 + width].ravel())
-    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                         shape=(2 * obs.N, L.n))
 
 
 def _huber_weights(r: np.ndarray, delta: float) -> tuple[np.ndarray, float]:

@@ -64,22 +64,6 @@ def find_chart(bgr8: np.ndarray) -> np.ndarray | None:
     return quads.reshape(24, 4, 2)
 
 
-def chart_quads_from_corners(corners: np.ndarray, cols: int = 6, rows: int = 4, patch_frac: float = 0.7
-                             ) -> np.ndarray:
-    """Patch quads ``(rows*cols, 4, 2)`` from the chart's four outer corners (the
-    corners of dark skin, bluish green, white... i.e. TL, TR, BR, BL of the patch grid
-    as the chart is read), by the homography of the chart's regular layout."""
-    src = np.array([[0, 0], [cols, 0], [cols, rows], [0, rows]], np.float64)
-    H = cv2.getPerspectiveTransform(src.astype(np.float32), np.asarray(corners, np.float32))
-    j, i = np.meshgrid(np.arange(cols), np.arange(rows))
-    cx, cy = j.ravel() + 0.5, i.ravel() + 0.5
-    h = patch_frac / 2
-    q = np.stack([np.stack([cx - h, cy - h], 1), np.stack([cx + h, cy - h], 1),
-                  np.stack([cx + h, cy + h], 1), np.stack([cx - h, cy + h], 1)], axis=1)
-    p = np.c_[q.reshape(-1, 2), np.ones(q.shape[0] * 4)] @ H.T
-    return (p[:, :2] / p[:, 2:3]).reshape(-1, 4, 2)
-
-
 def patch_means(img: np.ndarray, quads: np.ndarray, shrink: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std ``(24, 3)`` of ``img (H, W, 3)`` inside each quad shrunk about its
     centre by ``shrink`` (keeps away from patch borders and blur)."""

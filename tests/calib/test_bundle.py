@@ -7,6 +7,7 @@ gauge and scale, and disconnected cameras."""
 import cv2
 import numpy as np
 import pytest
+import scipy.sparse as sp
 
 from calib import bundle as B
 from calib.evaluate import rig_errors, summary
@@ -49,6 +50,28 @@ def _small_problem():
     return L, x, views, B._Obs(L, views, OBJ)
 
 
+def _sparse_jacobian(L, obs, J: np.ndarray) -> sp.csr_matrix:
+    """:func:`_evaluate`'s Jacobian as the sparse ``(2N, n)`` matrix, rows (corner, u/v)
+    in the order of ``views`` (for checks)."""
+    nf = L.nf
+    Jn = J.transpose(0, 3, 2, 1)[obs.valid]                                 # (N, 2, q)
+    ci = np.broadcast_to(obs.vcam[:, None], obs.valid.shape)[obs.valid]
+    pi = np.broadcast_to(obs.vpose[:, None], obs.valid.shape)[obs.valid]
+    intr0 = np.array([L.intr0[c] for c in L.cams])
+    extr0 = np.array([L.extr0.get(c, -1) for c in L.cams])
+    pose0 = np.array([L.pose0[p] for p in L.poses])
+    rr = np.arange(2 * obs.N).reshape(obs.N, 2)
+    rows, cols, vals = [], [], []
+    for k0, c0, width in ((0, intr0[ci], nf), (nf, extr0[ci], 6), (nf + 6, pose0[pi], 6)):
+        keep = c0 >= 0
+        rows.append(np.repeat(rr[keep][:, :, None], width, axis=2).ravel())
+        cols.append(np.broadcast_to((c0[keep][:, None] + np.arange(width))[:, None, :],
+                                    (int(keep.sum()), 2, width)).ravel())
+        vals.append(Jn[keep][:, :, k0:k0 + width].ravel())
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(2 * obs.N, L.n))
+
+
 def test_residuals_match_opencv_projection():
     """The vectorised projection (calib.bundle._evaluate) is OpenCV's: residuals equal
     cv2.projectPoints of the composed pose minus the observations to 1e-9 px."""
@@ -71,7 +94,7 @@ def test_jacobian_matches_finite_differences():
     L, x, views, obs = _small_problem()
     rpad, Jpad = B._evaluate(L, x, obs, True)
     r = obs.flat(rpad)
-    Jsp = B._sparse_jacobian(L, obs, Jpad)
+    Jsp = _sparse_jacobian(L, obs, Jpad)
     J = Jsp.toarray()
     rng = np.random.default_rng(0)
     for k in rng.choice(L.n, 40, replace=False):
