@@ -73,6 +73,8 @@ def read_session(folder) -> dict:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{folder.location}/session.json: not valid JSON ({exc})") from None
     where = f"{folder.location}/session.json"
+    if not isinstance(s, dict):
+        raise InputError(f"{where}: expected a JSON object, found {type(s).__name__}")
     if s.get("format") != "lightstage-calibration-session":
         raise InputError(f"{where}: format must be 'lightstage-calibration-session', found {s.get('format')!r}")
     cams = s.get("cameras")
@@ -86,6 +88,11 @@ def read_session(folder) -> dict:
     if s.get("transfer", "srgb") not in ("srgb", "linear"):
         raise InputError(f"{where}: 'transfer' must be 'srgb' or 'linear', found {s.get('transfer')!r}")
     s["board_spec"] = BoardSpec.from_json(s.get("board"), f"{where} board")
+    chart = s.get("chart")
+    if chart is not None and not isinstance(chart, dict):
+        raise InputError(f"{where}: 'chart' must be an object {{\"reference\": <chart name>}}, found {chart!r}")
+    if chart and not isinstance(chart.get("reference", ""), str):
+        raise InputError(f"{where} chart.reference: expected a chart name, found {chart['reference']!r}")
     w = s.get("world")
     if w is not None:
         try:

@@ -10,6 +10,7 @@ centres at integer coordinates), or ``None`` plus the reason the image was rejec
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -38,21 +39,38 @@ class BoardSpec:
         btype = d.get("type")
         if btype not in ("charuco", "chessboard"):
             raise InputError(f"{where}.type: expected 'charuco' or 'chessboard', found {btype!r}")
-        try:
-            sx, sy = int(d["squares_x"]), int(d["squares_y"])
-            sq = float(d["square_mm"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"{where}: squares_x, squares_y and square_mm are required numbers ({exc})") from None
-        if sx < 3 or sy < 3 or sq <= 0:
-            raise InputError(f"{where}: need squares_x, squares_y >= 3 and square_mm > 0, found {sx}, {sy}, {sq}")
-        marker = float(d.get("marker_mm", 0.0) or 0.0)
-        dictionary = str(d.get("dictionary", "DICT_5X5_250"))
+
+        def number(key: str, integer: bool):
+            if key not in d:
+                raise InputError(f"{where}.{key}: required field is missing")
+            v = d[key]
+            ok = isinstance(v, int) if integer else isinstance(v, (int, float)) and math.isfinite(v)
+            if isinstance(v, bool) or not ok:
+                raise InputError(f"{where}.{key}: expected {'an integer' if integer else 'a number'},"
+                                 f" found {v!r} ({type(v).__name__})")
+            return v
+
+        sx, sy = number("squares_x", True), number("squares_y", True)
+        sq = float(number("square_mm", False))
+        for key, v in (("squares_x", sx), ("squares_y", sy)):
+            if v < 3:
+                raise InputError(f"{where}.{key}: expected an integer >= 3 (squares, not corners), found {v!r}")
+        if sq <= 0:
+            raise InputError(f"{where}.square_mm: expected a number > 0, found {d['square_mm']!r}")
+        marker = d.get("marker_mm")
+        marker = 0.0 if marker is None else float(number("marker_mm", False))
+        dictionary = d.get("dictionary", "DICT_5X5_250")
+        if not isinstance(dictionary, str):
+            raise InputError(f"{where}.dictionary: expected an ArUco dictionary name, found {dictionary!r}")
+        legacy = d.get("legacy_pattern", False)
+        if not isinstance(legacy, bool):
+            raise InputError(f"{where}.legacy_pattern: expected true or false, found {legacy!r}")
         if btype == "charuco":
             if not 0 < marker < sq:
                 raise InputError(f"{where}.marker_mm: expected 0 < marker_mm < square_mm ({sq}), found {marker}")
             if not hasattr(cv2.aruco, dictionary):
                 raise InputError(f"{where}.dictionary: unknown ArUco dictionary {dictionary!r}")
-        return BoardSpec(btype, sx, sy, sq, marker, dictionary, bool(d.get("legacy_pattern", False)))
+        return BoardSpec(btype, sx, sy, sq, marker, dictionary, legacy)
 
     @property
     def n_corners(self) -> int:

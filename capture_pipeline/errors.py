@@ -31,6 +31,10 @@ class StoreError(PipelineError):
     exit_code = 3
 
 
+class CorruptError(StoreError):
+    """Stored bytes do not match their digest (or are gone): nothing was handed out."""
+
+
 class StageError(PipelineError):
     """A stage failed for a reason other than bad input (e.g. it did not converge)."""
 

@@ -113,7 +113,7 @@ def run(workspace: Path = typer.Option(..., "--workspace", "-w", help="workspace
 @app.command()
 def status(workspace: Path = typer.Option(..., "--workspace", "-w"),
            subject: Optional[List[str]] = typer.Option(None, "--subject", "-s")):
-    """Per rig/subject and stage: done (cache hit), stale or missing, with artifact ids."""
+    """Per rig/subject and stage: done (cache hit), stale, corrupt (its manifest) or missing, with ids."""
     from rich.console import Console
     from rich.table import Table
 
@@ -121,7 +121,7 @@ def status(workspace: Path = typer.Option(..., "--workspace", "-w"),
     t = Table(title=f"status of {workspace}")
     for c in ("owner", "stage", "status", "artifact"):
         t.add_column(c)
-    colours = {"done": "green", "stale": "yellow", "missing": "red"}
+    colours = {"done": "green", "stale": "yellow", "corrupt": "red", "failed": "red", "missing": "red"}
     for s in r.status(subject or None):
         t.add_row(f"{s.node.level}/{s.node.owner}", s.node.stage,
                   f"[{colours.get(s.status, 'white')}]{s.status}[/]", (s.artifact_id or "-")[:16])
@@ -158,36 +158,70 @@ def show(ref: str = typer.Argument(..., help="ref name (subject/<id>/<stage>) or
 
 @app.command()
 def checkout(ref: str, out: Path, workspace: Optional[Path] = typer.Option(None, "--workspace", "-w"),
-             store: Optional[str] = StoreOpt):
-    """Write an artifact's members out as ordinary files (EXR, PNG, OBJ, JSON, npy)."""
+             store: Optional[str] = StoreOpt,
+             repair: bool = typer.Option(False, help="when a member is corrupt or missing: delete it (and the"
+                                         " action entries that would serve it), rerun the workspace (-w) and"
+                                         " check out again")):
+    """Write an artifact's members out as ordinary files (EXR, PNG, OBJ, JSON, npy), each one
+    hashed while it is written; nothing is written when any member is corrupt."""
+    from capture_pipeline.errors import CorruptError, StoreError
     from capture_pipeline.store.checkout import checkout as do_checkout
+    from capture_pipeline.store.checkout import repair_artifact
 
     st = _ws_store(workspace, store)
-    files = do_checkout(st.view(st.resolve(ref)), out)
+    aid = st.resolve(ref)
+    label = ref if ref != aid else None
+    try:
+        files = do_checkout(st.view(aid), out, label=label)
+    except CorruptError as exc:
+        if not repair:
+            msg = str(exc) if label is None or label in str(exc) else f"{label}: {exc}"
+            hint = "'checkout --repair -w WORKSPACE'" if workspace is None else "'checkout --repair'"
+            raise CorruptError(f"{msg}; {hint} recomputes it") from None
+        for line in repair_artifact(st, aid, label):
+            _echo(line)
+        if workspace is None:
+            raise StoreError(f"checkout {ref}: deleted what was corrupt; rerun the workspace that made it"
+                             " (or pass --workspace) to recompute it, then check out again") from None
+        r = _runner(workspace, None, None, None)
+        try:
+            done = r.run()
+        finally:
+            r.executor.close()
+        _echo(f"recomputed: {len(done)} node(s) done; log: {r.events.path}")
+        aid = st.resolve(ref)
+        files = do_checkout(st.view(aid), out, label=label)
     _echo(f"{len(files)} file(s) written to {out}")
 
 
 @app.command()
 def verify(workspace: Optional[Path] = typer.Option(None, "--workspace", "-w"), store: Optional[str] = StoreOpt,
            sample: Optional[int] = typer.Option(None, help="re-hash only N randomly chosen blobs"),
-           repair: bool = typer.Option(False, help="delete corrupt blobs so the next run recomputes them")):
-    """Re-hash blobs and report every corrupt or missing one (exit 1 if any)."""
+           repair: bool = typer.Option(False, help="delete corrupt blobs and the action entries that would serve"
+                                       " an incomplete artifact, so the next run recomputes them")):
+    """Re-hash blobs and report every corrupt or missing one with the artifact and member it
+    belongs to (exit 1 if any, or with --repair if something could not be repaired)."""
+    from capture_pipeline.store.verify import repair as do_repair
     from capture_pipeline.store.verify import verify as do_verify
 
     st = _ws_store(workspace, store)
     rep = do_verify(st, sample=sample)
-    for d in rep.missing:
-        _echo(f"missing {d}")
-    for d in rep.corrupt:
-        _echo(f"corrupt {d}")
-        if repair:
-            st.delete_blob(d)
-    for p in rep.changed_raw:
-        _echo(f"changed raw file {p}")
+    for p in rep.problems:
+        _echo(p.line())
     _echo(f"checked {rep.checked} blob(s): {len(rep.missing)} missing, {len(rep.corrupt)} corrupt,"
           f" {len(rep.changed_raw)} raw file(s) changed")
-    if not rep.ok:
+    if rep.ok:
+        return
+    if not repair:
         raise typer.Exit(1)
+    fixed = do_repair(st, rep)
+    for line in fixed.deleted:
+        _echo(line)
+    for line in fixed.failed:
+        _echo(line)
+    if not fixed.ok:
+        raise typer.Exit(1)
+    _echo(f"repaired: deleted {len(fixed.deleted)} item(s); the next run recomputes what needed them")
 
 
 @app.command()

@@ -2,7 +2,8 @@
 
 Events (one JSON object a line, appended to ``<workspace>/logs/events.jsonl``):
 ``run_start``, ``run_end``, ``stage_start``, ``stage_end``, ``cache_hit``,
-``cache_miss``, ``chunk_done``, ``error``; each with ``t`` (unix time), ``run`` (run id)
+``cache_miss``, ``chunk_done``, ``stage_error`` (a node failed: its ``message``, one line),
+``error`` (the run stopped); each with ``t`` (unix time), ``run`` (run id)
 and ``node`` (``subject/<id>/<stage>``) where it applies.  Timings live here, never in
 artifacts, so artifacts stay byte-identical between runs.
 """

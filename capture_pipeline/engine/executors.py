@@ -6,7 +6,10 @@ ranges, config JSON), never arrays: a worker opens the store itself and writes i
 outputs there, so results are byte-identical whichever executor ran them.
 
 - ``serial``: in this process, in order (debugging, tiny runs).
-- ``process``: a local process pool (spawned workers, one BLAS/OpenCV thread each).
+- ``process``: a local process pool (spawned workers, one BLAS/OpenCV thread each).  The
+  workers die with the run: on Linux a parent-death signal (``PR_SET_PDEATHSIG``), and
+  everywhere a watchdog thread that exits the worker once its parent is gone, so a
+  SIGKILLed run leaves no worker behind.
 - ``dask``: Dask distributed; a LocalCluster unless a scheduler address is given.  The
   workers must see the same store (a shared filesystem or an object store) and the raw
   capture folders.
@@ -16,6 +19,10 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
+import sys
+import threading
+import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, Callable, Iterable, Iterator, Protocol
 
@@ -46,7 +53,42 @@ class SerialExecutor:
         pass
 
 
-def _worker_init() -> None:
+#: Seconds between two looks of a worker's watchdog at its parent.
+WATCHDOG_S = 0.5
+_PR_SET_PDEATHSIG = 1
+
+
+def _watch_parent(parent: int) -> None:
+    while True:
+        time.sleep(WATCHDOG_S)
+        if os.getppid() != parent:  # re-parented: the run is gone
+            os._exit(1)
+
+
+def _die_with_parent(parent: int, pdeathsig: bool) -> None:
+    """Make this worker end when the process that started it ends, even by SIGKILL.
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, then a look at the parent's pid (it may
+    have died before the prctl).  The signal follows the *thread* that started the worker,
+    so it is asked for only when that was the main thread.  Everywhere: a daemon thread
+    that polls ``os.getppid()``.
+    """
+    if pdeathsig and sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass  # the watchdog still covers it
+    if os.getppid() != parent:
+        os._exit(1)
+    threading.Thread(target=_watch_parent, args=(parent,), name="parent-watchdog", daemon=True).start()
+
+
+def _worker_init(parent: int | None = None, pdeathsig: bool = False) -> None:
+    if parent is not None:
+        _die_with_parent(parent, pdeathsig)
     # One thread per worker process: the pool already uses every core.
     for v in _THREAD_VARS:
         os.environ[v] = "1"
@@ -66,14 +108,22 @@ class ProcessExecutor:
     name = "process"
 
     def __init__(self, workers: int = 0):
-        self.workers = workers or os.cpu_count() or 1
+        self.workers = _check_workers(workers) or os.cpu_count() or 1
         self._pool: ProcessPoolExecutor | None = None
+        self._pdeathsig = False
 
     def _get(self) -> ProcessPoolExecutor:
+        # workers are started by the thread that submits; the parent-death signal follows
+        # that thread, so only a pool used from the main thread asks for it
+        main = threading.current_thread() is threading.main_thread()
+        main = main and not os.environ.get("CAPTURE_PIPELINE_NO_PDEATHSIG")  # (tests: the watchdog alone)
+        if self._pool is not None and self._pdeathsig and not main:
+            self.close()
         if self._pool is None:
+            self._pdeathsig = main
             self._pool = ProcessPoolExecutor(max_workers=self.workers,
                                              mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_worker_init)
+                                             initializer=_worker_init, initargs=(os.getpid(), main))
         return self._pool
 
     def map(self, fn, items):
@@ -104,7 +154,7 @@ class DaskExecutor:
     name = "dask"
 
     def __init__(self, workers: int = 0, scheduler: str | None = None, processes: bool = True):
-        self.workers = workers or os.cpu_count() or 1
+        self.workers = _check_workers(workers) or os.cpu_count() or 1
         self.scheduler = scheduler
         self.processes = processes
         self._client = None
@@ -140,7 +190,14 @@ class DaskExecutor:
             self._cluster = None
 
 
+def _check_workers(workers) -> int:
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 0:
+        raise ConfigError(f"--workers: expected an integer >= 0 (0 = every core), found {workers!r}")
+    return workers
+
+
 def make_executor(name: str, workers: int = 0, scheduler: str | None = None) -> Executor:
+    _check_workers(workers)
     if name == "serial":
         return SerialExecutor()
     if name == "process":

@@ -14,6 +14,7 @@ from typing import Callable
 
 from capture_pipeline.engine.stage import Memoised
 from capture_pipeline.store import Store
+from capture_pipeline.store.locks import hold
 from capture_pipeline.store.memo import MemoRecord, lookup_memo, memo_action_key, put_memo
 
 
@@ -43,7 +44,7 @@ class StoreMemo:
         m = self.lookup(key)
         if m is not None:
             return m
-        with self._lock, self._store.lock(memo_action_key(key)):
+        with self._lock, hold(self._store, memo_action_key(key), what=f"memo {name}"):
             rec = lookup_memo(self._store, key)  # another task may have built it meanwhile
             if rec is None:
                 rec = put_memo(self._store, key, build(), schema=schema, name=name, attrs=attrs,

@@ -166,12 +166,13 @@ class Planner:
         src = self.ws.source or "workspace"
         for name in self.ws.stage_overrides:
             if name not in self.stages:
-                raise ConfigError(f"{src} [stages.{name}]: unknown stage;"
+                raise ConfigError(f"{src} [stages.{name}]: unknown stage '{name}';"
                                   f" known stages: {', '.join(sorted(self.stages))}")
         for o in list(self.ws.rigs.values()) + list(self.ws.subjects.values()):
             for name in o.overrides:
                 if name not in self.stages:
-                    raise ConfigError(f"{src} [{o.level}s.{o.id}.stages.{name}]: unknown stage")
+                    raise ConfigError(f"{src} [{o.level}s.{o.id}.stages.{name}]: unknown stage '{name}';"
+                                      f" known stages: {', '.join(sorted(self.stages))}")
             for kind, p in o.raws.items():
                 if not p.exists():
                     raise ConfigError(f"{src} [{o.level}s.{o.id}].{kind}: path '{p}' does not exist")

@@ -7,10 +7,19 @@ chunked stages, each with its own action key, so a killed run resumes per chunk,
 ``finalize`` here).  Tasks carry only ids, config JSON and chunk ranges: :func:`execute`
 opens the store in whatever process runs it.  The action entry is written last, after
 the artifact, and refs after that.
+
+Each task and merge holds its action key's lock (:mod:`capture_pipeline.store.locks`) and
+looks the key up again once it has it: a node that another run finished meanwhile is a
+``cache_hit`` (the wait is logged: ``waiting for run <pid> on <host>``), not computed or
+merged twice.  A node that fails gets a ``stage_error`` event (its message, one line),
+which :meth:`Runner.status` reports as ``failed`` until a later run finishes the node.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -24,7 +33,7 @@ from capture_pipeline.engine.plan import Node, Planner, action_key, provenance
 from capture_pipeline.engine.stage import Inputs, config_from_dict
 from capture_pipeline.engine.workspace import Owner, Workspace
 from capture_pipeline.errors import ConfigError, PipelineError, StageError
-from capture_pipeline.store import Store, open_store
+from capture_pipeline.store import Store, locks, open_store
 
 
 @dataclass(frozen=True)
@@ -39,6 +48,8 @@ class Task:
     key: str              # action key
     chunk: tuple[int, int] | None = None
     force: bool = False
+    run: tuple = ()       # (pid of the run's main process, run id): written into the locks
+    label: str = ""       # the node (and frames), for messages
 
 
 def open_inputs(store: Store, inputs: dict) -> Inputs:
@@ -64,16 +75,29 @@ def _deterministic_numerics():
     return threadpool_limits(limits=1, user_api="blas")
 
 
-def execute(task: Task) -> tuple[str, dict]:
-    """Run one task in whatever process the executor chose; return the artifact id and
-    the stage's timings (for the event log; empty on a cache hit)."""
+def execute(task: Task) -> tuple[str, dict, bool]:
+    """Run one task in whatever process the executor chose; return the artifact id, the
+    stage's timings (for the event log; empty on a cache hit) and whether the result was
+    found done (by another run, while this task waited for the lock).  An exception leaves
+    with ``task_key`` set, so the runner can say which node failed."""
+    try:
+        return _execute(task)
+    except BaseException as exc:
+        with contextlib.suppress(Exception):
+            exc.task_key = task.key  # type: ignore[attr-defined]
+        raise
+
+
+def _execute(task: Task) -> tuple[str, dict, bool]:
+    if task.run:
+        locks.set_run(*task.run)
     store = open_store(task.store_url)
     stage = registry.get(task.stage, task.module)
-    with store.lock(task.key):
+    with locks.hold(store, task.key, what=task.label or task.stage):
         if not task.force:
             hit = store.lookup_action(task.key)
             if hit:
-                return hit, {}
+                return hit, {}, True
         cfg = config_from_dict(stage.config, task.params, f"stage {stage.name} config")
         inputs = open_inputs(store, task.inputs)
         prov = provenance(stage, task.params, task.inputs, task.chunk)
@@ -91,16 +115,23 @@ def execute(task: Task) -> tuple[str, dict]:
                              f" failed: {type(exc).__name__}: {exc}") from exc
         aid = write_result(store, result, prov)
         store.record_action(task.key, aid)
-        return aid, dict(result.timings)
+        return aid, dict(result.timings), False
 
 
 @dataclass
 class NodeState:
     node: Node
-    status: str                 # done | stale | missing
+    status: str                 # done | stale | corrupt | missing | failed
     artifact_id: str | None = None
     key: str | None = None
     ref_id: str | None = None
+    error: str = ""             # failed: the stage_error message
+    log: str = ""               # failed: where the event is (log file and run id)
+
+
+def _one_line(exc: BaseException) -> str:
+    lines = [ln for ln in str(exc).splitlines() if ln.strip()]
+    return lines[0] if lines else type(exc).__name__
 
 
 @dataclass
@@ -114,6 +145,7 @@ class _Running:
     ins: dict
     t0: float
     n_tasks: int = 1
+    forced: bool = False
     chunk_ids: list[str | None] | None = None   # chunked stages only
     config: Any = None                          # chunked: for finalize
     inputs: Inputs | None = None                # chunked: for finalize
@@ -155,7 +187,43 @@ class Runner:
                 done[n] = hit
                 out.append(NodeState(n, "done", hit, key, ref_id))
             else:
-                out.append(NodeState(n, "stale" if ref_id else "missing", ref_id, key, ref_id))
+                aid = self.store.lookup_action(key, check=False) or ref_id  # a manifest that fails its hash
+                bad = aid is not None and self.store.manifest_corrupt(aid)  # is "corrupt", not "stale"
+                out.append(NodeState(n, "corrupt" if bad else "stale" if ref_id else "missing", ref_id, key, ref_id))
+        fails = self.failures()
+        for s in out:
+            f = fails.get(s.node.ref)
+            if f is not None and s.status in ("stale", "missing"):
+                s.status, s.error = "failed", f.get("message", "")
+                s.log = f"{self.log_path} (stage_error event of run {f.get('run', '?')})"
+        return out
+
+    @property
+    def log_path(self):
+        return self.events.path or self.ws.log_dir / "events.jsonl"
+
+    def failures(self) -> dict[str, dict]:
+        """node ref -> its last ``stage_error`` event, for nodes no later run finished."""
+        out: dict[str, dict] = {}
+        try:
+            f = open(self.log_path, encoding="utf-8")
+        except OSError:
+            return out
+        with f:
+            for line in f:
+                if not any(k in line for k in ('"stage_error"', '"stage_end"', '"cache_hit"')):
+                    continue
+                try:
+                    e = json.loads(line)
+                except ValueError:
+                    continue  # a line cut by a kill
+                node = e.get("node") if isinstance(e, dict) else None
+                if not isinstance(node, str):
+                    continue
+                if e.get("event") == "stage_error":
+                    out[node] = e
+                elif e.get("event") in ("stage_end", "cache_hit"):
+                    out.pop(node, None)
         return out
 
     def _status_of(self, n: Node, done: dict[Node, str]) -> str | None:
@@ -177,7 +245,15 @@ class Runner:
         pl.check_force(force)
         nodes = pl.plan(subjects, until, only)
         pl.check_config(nodes)
+        if not nodes:
+            src = self.ws.source or "workspace"
+            if not self.ws.rigs and not self.ws.subjects:
+                raise ConfigError(f"{src}: nothing to run: no [rigs.<id>] or [subjects.<id>] in it (add a"
+                                  f" subject's capture folder, or use `capture-pipeline init --capture DIR`)")
+            raise ConfigError(f"{src}: nothing to run: no stage can run for the selected rigs/subjects"
+                              f" (check their raw inputs; known stages: {', '.join(sorted(self.stages))})")
         ev = self.events
+        locks.set_run(os.getpid(), ev.run_id)
         ev.emit("run_start", nodes=[n.ref for n in nodes], executor=self.executor.name)
         t0 = time.time()
         done: dict[Node, str] = {}
@@ -195,6 +271,8 @@ class Runner:
             raise
         finally:
             ev.close()
+            with contextlib.suppress(OSError):
+                locks.sweep(self.store)  # lock files left by killed runs
         ev.emit("run_end", seconds=round(time.time() - t0, 3))
         return done
 
@@ -220,48 +298,76 @@ class Runner:
                     continue
             ev.emit("cache_miss", node=n.ref, key=key)
             ev.emit("stage_start", node=n.ref, stage=st.name, version=st.version)
+            run = (os.getpid(), ev.run_id)
             if st.chunked is None:
-                tasks.append(Task(self.store.url, st.name, st.module, params, ins, key, None, forced))
+                tasks.append(Task(self.store.url, st.name, st.module, params, ins, key, None, forced, run, n.ref))
                 owners.append((n, None))
-                running[n] = _Running(n, key, params, ins, time.time())
+                running[n] = _Running(n, key, params, ins, time.time(), forced=forced)
             else:
-                cfg = config_from_dict(st.config, params, f"stage {st.name} config")
-                inputs = open_inputs(self.store, ins)
-                nf = int(st.chunked.n_frames(inputs, cfg))
+                try:
+                    cfg = config_from_dict(st.config, params, f"stage {st.name} config")
+                    inputs = open_inputs(self.store, ins)
+                    nf = int(st.chunked.n_frames(inputs, cfg))
+                except Exception as exc:
+                    self._failed(n, exc)
+                    raise
                 size = int(getattr(cfg, "chunk_frames", 0) or st.chunked.chunk_frames)
                 ranges = list(iter_chunks(nf, size))
                 for ci, r in enumerate(ranges):
                     ck = action_key(st, params, ins, (r.start, r.stop))
                     tasks.append(Task(self.store.url, st.name, st.module, params, ins, ck,
-                                      (r.start, r.stop), forced))
+                                      (r.start, r.stop), forced, run, f"{n.ref} frames {r.start}-{r.stop - 1}"))
                     owners.append((n, ci))
-                running[n] = _Running(n, key, params, ins, time.time(), len(ranges),
+                running[n] = _Running(n, key, params, ins, time.time(), len(ranges), forced,
                                       [None] * len(ranges), cfg, inputs)
                 ev.start_progress(n.ref, len(ranges))
         if not running:
             return
         counts: dict[Node, int] = {}
-        for i, (aid, timings) in self.executor.map(execute, tasks):
-            n, ci = owners[i]
-            counts[n] = counts.get(n, 0) + 1
-            r = running[n]
-            if ci is None:
-                done[n] = aid
-                self._finish(r, aid, timings)
-            else:
-                r.chunk_ids[ci] = aid  # type: ignore[index]
-                ev.emit("chunk_done", node=n.ref, chunk=list(tasks[i].chunk), artifact=aid,
-                        timings=timings)
-                ev.advance(n.ref, counts[n], r.n_tasks)
+        by_key = {t.key: owners[i][0] for i, t in enumerate(tasks)}
+        try:
+            for i, (aid, timings, cached) in self.executor.map(execute, tasks):
+                n, ci = owners[i]
+                counts[n] = counts.get(n, 0) + 1
+                r = running[n]
+                if ci is None:
+                    done[n] = aid
+                    if cached:
+                        self._cached(r, aid)
+                    else:
+                        self._finish(r, aid, timings)
+                else:
+                    r.chunk_ids[ci] = aid  # type: ignore[index]
+                    ev.emit("chunk_done", node=n.ref, chunk=list(tasks[i].chunk), artifact=aid,
+                            timings=timings, **({"cached": True} if cached else {}))
+                    ev.advance(n.ref, counts[n], r.n_tasks)
+        except Exception as exc:
+            failed = by_key.get(getattr(exc, "task_key", None))
+            if failed is not None:
+                self._failed(failed, exc)
+            raise
         for n, r in running.items():
             if r.chunk_ids is not None:
-                done[n] = aid = self._finalize(r)
+                try:
+                    done[n] = aid = self._finalize(r)
+                except Exception as exc:
+                    self._failed(n, exc)
+                    raise
+
+    def _failed(self, n: Node, exc: BaseException) -> None:
+        """Record a node's failure (the report and ``status`` show it as failed)."""
+        self.events.emit("stage_error", node=n.ref, stage=n.stage, type=type(exc).__name__,
+                         message=_one_line(exc))
 
     def _finalize(self, r: _Running) -> str:
         """Merge a chunked node's chunk artifacts with its ``finalize`` Result."""
         st = self.stages[r.node.stage]
         ids: list[str] = list(r.chunk_ids)  # type: ignore[arg-type]
-        with self.store.lock(r.key):
+        with locks.hold(self.store, r.key, what=f"{r.node.ref} (merge)"):
+            hit = None if r.forced else self.store.lookup_action(r.key)
+            if hit:  # another run merged it while this one waited for the lock
+                self._cached(r, hit)
+                return hit
             chunks = [self.store.view(c) for c in ids]
             final = None
             if st.chunked.finalize:  # type: ignore[union-attr]
@@ -273,6 +379,12 @@ class Runner:
             self.store.record_action(r.key, aid)
         self._finish(r, aid, final.timings if final is not None else {})
         return aid
+
+    def _cached(self, r: _Running, aid: str) -> None:
+        """A node that another run (or task) finished while this one waited for its lock."""
+        self.store.set_ref(r.node.ref, aid)
+        self.events.emit("cache_hit", node=r.node.ref, artifact=aid, waited=True,
+                         seconds=round(time.time() - r.t0, 3))
 
     def _finish(self, r: _Running, aid: str, timings: dict) -> None:
         self.store.set_ref(r.node.ref, aid)

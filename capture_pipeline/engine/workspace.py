@@ -179,12 +179,19 @@ def init(root: str | os.PathLike, rigs: dict[str, dict] | None = None,
          subjects: dict[str, dict] | None = None, force: bool = False,
          stages: dict[str, dict] | None = None) -> Path:
     """Create ``root/workspace.toml`` (refusing to overwrite unless ``force``); ``stages``
-    gives per-stage config overrides (``{"texture": {"resolution": 1024}}``)."""
+    gives per-stage config overrides (``{"texture": {"resolution": 1024}}``).  Every raw
+    path must exist (a workspace that cannot run is not written)."""
     root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
     p = root / FILENAME
     if p.exists() and not force:
         raise ConfigError(f"{p}: already exists (use --force to overwrite)")
+    for level, owners, kinds in (("rigs", rigs, RIG_RAW_KINDS), ("subjects", subjects, SUBJECT_RAW_KINDS)):
+        for oid, t in (owners or {}).items():
+            for k, v in t.items():
+                if k in kinds and not Path(v).exists():
+                    raise ConfigError(f"{p}: not written: [{level}.{oid}].{k} (--{k.replace('_', '-')}):"
+                                      f" path '{v}' does not exist")
+    root.mkdir(parents=True, exist_ok=True)
 
     def q(v: str) -> str:
         return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 from math import gcd
 from pathlib import Path
 
@@ -17,6 +18,7 @@ import numpy as np
 from capture_pipeline.errors import InputError
 
 _SUBTYPES = {16: "PCM_16", 24: "PCM_24"}
+_OBJECT_REPR = re.compile(r"<[^<>]* at 0x[0-9a-fA-F]+>")
 
 
 def read_wav(src: str | os.PathLike | bytes, name: str | None = None
@@ -35,7 +37,9 @@ def read_wav(src: str | os.PathLike | bytes, name: str | None = None
             subtype = snd.subtype
             data = snd.read(dtype="float32", always_2d=True)
     except (sf.LibsndfileError, RuntimeError) as e:
-        raise InputError(f"{label}: not a readable WAV file ({e})") from None
+        # libsndfile's own words (str(e) names the opened object: '<_io.BytesIO object at 0x..>')
+        why = getattr(e, "error_string", "") or _OBJECT_REPR.sub("the data", str(e))
+        raise InputError(f"{label}: not a readable WAV file ({why.strip().rstrip('.')})") from None
     depth = {"PCM_16": 16, "PCM_24": 24, "PCM_32": 32, "FLOAT": 32}.get(subtype, 0)
     return data, int(sr), depth
 

@@ -66,7 +66,9 @@ class Page:
     ``metrics``: key -> {"value", "threshold", "compare", "unit", "label", "headline",
     "ok"}; ``tables``: key -> {"caption", "rows": [dict, ...]}; ``figures``: key ->
     {"caption", "data": PNG bytes}; ``provenance``: {"stage", "version", "params",
-    "inputs": {slot: artifact id}}; ``members``: [{"name", "size", "kind"}].
+    "inputs": {slot: artifact id}}; ``members``: [{"name", "size", "kind"}].  A failed
+    stage has ``error`` (the one-line message) and ``log`` (where the failure is recorded:
+    the event log and the run).
     """
 
     level: str
@@ -82,6 +84,7 @@ class Page:
     provenance: dict = field(default_factory=dict)
     members: list = field(default_factory=list)
     error: str = ""
+    log: str = ""
 
 
 @dataclass
@@ -378,6 +381,7 @@ def _index_context(site: Site, paths: dict[tuple, str]) -> dict:
     by_key = {(p.level, p.owner, p.stage): p for p in site.pages}
     grids = []
     failures = []
+    failed_pages = []
     counts = {s: 0 for s in STATUSES}
     for level in LEVELS:
         pages = [p for p in site.pages if p.level == level]
@@ -396,6 +400,9 @@ def _index_context(site: Site, paths: dict[tuple, str]) -> dict:
                 counts[p.status] += 1
                 metrics = _metric_rows(p)
                 href = _href(paths[(level, owner, stage)], "")
+                if p.status == "failed":
+                    failed_pages.append({"level": level, "owner": owner, "stage": stage, "href": href,
+                                         "error": p.error, "log": p.log})
                 failed = [m for m in metrics if m["ok"] is False]
                 for m in failed:
                     failures.append({"level": level, "owner": owner, "stage": stage,
@@ -404,14 +411,14 @@ def _index_context(site: Site, paths: dict[tuple, str]) -> dict:
                 cells.append({"status": p.status, "href": href, "stage": stage,
                               "metrics": heads[:MAX_CELL_METRICS],
                               "more": max(0, len(heads) - MAX_CELL_METRICS),
-                              "n_failed": len(failed), "error": p.error,
+                              "n_failed": len(failed), "error": p.error, "log": p.log,
                               "version": p.version})
             rows.append({"owner": owner, "cells": cells})
         grids.append({"level": level, "title": "Rigs" if level == "rig" else "Subjects",
                       "stages": cols, "rows": rows})
     shown = [s for s in STATUSES if s != "blocked" or counts[s]]
-    return {"site": site, "grids": grids, "failures": failures, "counts": counts,
-            "statuses": shown, "css": "style.css"}
+    return {"site": site, "grids": grids, "failures": failures, "failed_pages": failed_pages,
+            "counts": counts, "statuses": shown, "css": "style.css"}
 
 
 def render_site(site: Site, out_dir: Path) -> Path:

@@ -5,8 +5,11 @@
   target folder, are fsynced and ``os.replace`` d into place; objects are then made
   read-only.  Readers therefore never see a partial file, whenever a process dies.
 - :class:`FsspecBackend`: any fsspec filesystem (``s3://``, ``gs://``, ``memory://``).
-  Objects are create-only (an existing key is never rewritten); mutable keys (refs) are
-  single PUTs, which object stores make atomic.
+  Objects are create-only; mutable keys (refs) are single PUTs, which object stores make
+  atomic.
+
+``create`` never rewrites a key; the store rewrites a damaged object (wrong size, or bytes
+that do not hash to its name) with ``replace(key, data, readonly=True)``, atomically too.
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from __future__ import annotations
 import os
 import tempfile
 from pathlib import Path
-from typing import Iterator, Protocol
+from typing import BinaryIO, Iterator, Protocol
 
 
 class Backend(Protocol):
@@ -23,10 +26,12 @@ class Backend(Protocol):
     def exists(self, key: str) -> bool: ...
     def size(self, key: str) -> int | None: ...
     def read(self, key: str) -> bytes: ...
+    def open(self, key: str) -> BinaryIO:
+        """The key's bytes as a file to stream from (FileNotFoundError when absent)."""
     def create(self, key: str, data: bytes, readonly: bool = True) -> bool:
         """Write ``key`` unless it exists; True when this call wrote it."""
-    def replace(self, key: str, data: bytes) -> None:
-        """Atomically (re)write a mutable key."""
+    def replace(self, key: str, data: bytes, readonly: bool = False) -> None:
+        """Atomically (re)write a key: a mutable one, or a damaged object."""
     def delete(self, key: str) -> None: ...
     def list(self, prefix: str) -> Iterator[str]: ...
     def local_path(self, key: str) -> str | None:
@@ -52,6 +57,9 @@ class LocalBackend:
 
     def read(self, key: str) -> bytes:
         return self._p(key).read_bytes()
+
+    def open(self, key: str) -> BinaryIO:
+        return open(self._p(key), "rb")
 
     def _write_atomic(self, key: str, data: bytes, readonly: bool) -> None:
         p = self._p(key)
@@ -87,8 +95,8 @@ class LocalBackend:
         self._write_atomic(key, bytes(data), readonly)
         return True
 
-    def replace(self, key: str, data: bytes) -> None:
-        self._write_atomic(key, bytes(data), False)
+    def replace(self, key: str, data: bytes, readonly: bool = False) -> None:
+        self._write_atomic(key, bytes(data), readonly)  # os.replace also replaces a read-only file
 
     def delete(self, key: str) -> None:
         p = self._p(key)
@@ -145,6 +153,9 @@ class FsspecBackend:
     def read(self, key: str) -> bytes:
         return self.fs.cat_file(self._p(key))
 
+    def open(self, key: str) -> BinaryIO:
+        return self.fs.open(self._p(key), "rb")
+
     def create(self, key: str, data: bytes, readonly: bool = True) -> bool:
         p = self._p(key)
         if self.fs.exists(p):
@@ -158,7 +169,7 @@ class FsspecBackend:
             self.fs.pipe_file(p, bytes(data))
         return True
 
-    def replace(self, key: str, data: bytes) -> None:
+    def replace(self, key: str, data: bytes, readonly: bool = False) -> None:
         self.fs.pipe_file(self._p(key), bytes(data))
 
     def delete(self, key: str) -> None:

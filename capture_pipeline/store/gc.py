@@ -5,6 +5,10 @@ chunk artifacts, so reruns stay cache hits).  A memo artifact (:mod:`.memo`) is 
 while every member of it is: a stage artifact that references its bytes keeps it, and its
 action entry, alive.  Action entries whose artifact is not live are dropped, so that
 ``gc`` really frees what no name points at; leftover temp files of killed writers go too.
+
+Provenance inputs may be None (an optional input left unset, e.g. the texture stage's
+``gt_textures``); they name nothing and are skipped.  A manifest whose bytes no longer hash
+to its id still marks whatever it lists (gc errs on the side of keeping).
 """
 
 from __future__ import annotations
@@ -37,17 +41,18 @@ def mark(store: Store, roots: Iterable[str]) -> set[str]:
     stack = list(roots)
     while stack:
         aid = stack.pop()
-        if aid in live:
-            continue
+        if not isinstance(aid, str) or aid in live:
+            continue  # None: an optional input that was not set
         live.add(aid)
         try:
-            m = store.get_manifest(aid)
+            m = store.get_manifest(aid, verify=False)
         except StoreError:
             continue
         for e in m["members"].values():
             live.add(e["digest"])
-        stack.extend(m.get("provenance", {}).get("inputs", {}).values())
-        stack.extend(m.get("provenance", {}).get("chunks", []))
+        prov = m.get("provenance", {})
+        stack.extend(v for v in (prov.get("inputs") or {}).values() if isinstance(v, str))
+        stack.extend(v for v in (prov.get("chunks") or []) if isinstance(v, str))
     return live
 
 
@@ -60,7 +65,7 @@ def gc(store: Store, dry_run: bool = True) -> GcReport:
         if aid in live:
             continue
         try:
-            m = store.get_manifest(aid)
+            m = store.get_manifest(aid, verify=False)
         except StoreError:
             continue
         if is_memo(m) and all(e["digest"] in live for e in m["members"].values()):

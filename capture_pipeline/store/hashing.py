@@ -12,6 +12,7 @@ import os
 import sqlite3
 import threading
 from pathlib import Path
+from typing import BinaryIO
 
 import blake3
 
@@ -32,6 +33,22 @@ def digest_file(path: str | os.PathLike) -> tuple[str, int]:
     else:
         with open(path, "rb") as f:
             h.update(f.read())
+    return h.hexdigest(), size
+
+
+def copy_hashing(src: BinaryIO, dst: BinaryIO | None = None) -> tuple[str, int]:
+    """Stream ``src`` to ``dst`` (or nowhere) in 8 MiB blocks, hashing as it goes:
+    ``(digest, size)`` of the bytes read, so what was written is what was hashed."""
+    h = blake3.blake3()
+    size = 0
+    while True:
+        block = src.read(_BLOCK)
+        if not block:
+            break
+        h.update(block)
+        if dst is not None:
+            dst.write(block)
+        size += len(block)
     return h.hexdigest(), size
 
 

@@ -15,6 +15,13 @@ are written.  Write order makes a crash at any moment harmless: member blobs, th
 manifest, then the action entry, then refs.  A manifest without an action entry is
 garbage for ``gc``; an action entry whose blobs are gone is a miss.  ``verify`` and
 ``gc`` are functions over a Store (:mod:`.verify`, :mod:`.gc`).
+
+Integrity: a manifest is re-hashed whenever it is read (it is small), member blobs are not
+(a cache hit checks that they exist with their recorded size); what leaves the store for a
+user (checkout, the report) goes through :meth:`Store.copy_verified`, which hashes while it
+streams and raises :class:`~capture_pipeline.errors.CorruptError` on a mismatch.  A write
+whose object exists keeps it only when it holds the right bytes (right size, and hashing
+to its name), else replaces it atomically.
 """
 
 from __future__ import annotations
@@ -25,13 +32,13 @@ import io
 import json
 import os
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, BinaryIO, Iterator
 
 import numpy as np
 
-from capture_pipeline.errors import StoreError
+from capture_pipeline.errors import CorruptError, StoreError
 from capture_pipeline.store.backend import Backend, LocalBackend, open_backend
-from capture_pipeline.store.hashing import HashCache, canonical_json, digest_bytes
+from capture_pipeline.store.hashing import HashCache, canonical_json, copy_hashing, digest_bytes, digest_file
 
 MANIFEST_FORMAT = 1
 
@@ -72,9 +79,32 @@ class Store:
 
     # ------------------------------------------------------------ blobs
     def put_blob(self, data: bytes) -> str:
+        """Store ``data`` under its digest.  An object already there is kept only when it
+        holds these bytes; a damaged one (truncated, or same size but other bytes) is
+        replaced atomically, so a recompute always repairs what it rewrites."""
         d = digest_bytes(data)
-        self.backend.create(_okey(d), data)
+        key = _okey(d)
+        if not self.backend.create(key, data) and self.object_digest(d, len(data)) != d:
+            self.backend.replace(key, data, readonly=True)
         return d
+
+    def object_digest(self, digest: str, size: int | None = None) -> str | None:
+        """What the object named ``digest`` really hashes to (None when absent); when
+        ``size`` is given and differs, ``"size:<n>"`` without reading it."""
+        key = _okey(digest)
+        n = self.backend.size(key)
+        if n is None:
+            return None
+        if size is not None and n != size:
+            return f"size:{n}"
+        path = self.backend.local_path(key)
+        try:
+            if path is not None:
+                return digest_file(path)[0]
+            with self.backend.open(key) as f:
+                return copy_hashing(f)[0]
+        except FileNotFoundError:
+            return None
 
     def has_object(self, digest: str) -> bool:
         """True when the bytes are in ``objects/`` (not only an external raw file)."""
@@ -107,6 +137,38 @@ class Store:
         except OSError:
             raise StoreError(f"raw file {x['path']} (blob {digest[:12]}) is gone") from None
         return data
+
+    def copy_verified(self, digest: str, dst: BinaryIO | None, what: str, size: int | None = None) -> int:
+        """Stream the blob's bytes into ``dst`` (None: only hash them), hashing as they go;
+        raise :class:`CorruptError` (naming ``what``, e.g. an artifact and member, and both
+        digests) when they are not the bytes named ``digest``, or are gone.  The caller
+        must discard what it wrote when this raises.  Returns the number of bytes."""
+        _check_digest(digest, what)
+        raw = None
+        try:
+            src = self.backend.open(_okey(digest))
+        except FileNotFoundError:
+            x = self.external(digest)
+            if x is None:
+                raise CorruptError(f"{what}: blob {digest} is missing from the store at {self.url}") from None
+            raw = x["path"]
+            try:
+                src = open(raw, "rb")
+            except OSError:
+                raise CorruptError(f"{what}: raw file {raw} (blob {digest[:12]}) is gone") from None
+        with src:
+            actual, n = copy_hashing(src, dst)
+        if actual != digest or (size is not None and n != size):
+            sizes = f", {n} bytes instead of {size}" if size is not None and n != size else ""
+            where = f"raw file {raw} changed since it was hashed" if raw else "stored bytes are corrupt"
+            raise CorruptError(f"{what}: {where} (expected digest {digest}, found {actual}{sizes})")
+        return n
+
+    def read_verified(self, digest: str, what: str, size: int | None = None) -> bytes:
+        """The blob's bytes, hashed as they are read (see :meth:`copy_verified`)."""
+        buf = io.BytesIO()
+        self.copy_verified(digest, buf, what, size)
+        return buf.getvalue()
 
     def blob_path(self, digest: str) -> str | None:
         """A local path holding the blob's bytes, when there is one (for memory-mapping)."""
@@ -144,8 +206,14 @@ class Store:
                                   members=members, provenance=provenance, qa=qa)
         return self.put_blob(canonical_json(manifest))
 
-    def get_manifest(self, artifact_id: str) -> dict:
+    def get_manifest(self, artifact_id: str, verify: bool = True) -> dict:
+        """The artifact's manifest; its bytes are re-hashed (manifests are small) and a
+        mismatch raises :class:`CorruptError` unless ``verify`` is False (``gc`` marks
+        conservatively from whatever still parses)."""
         data = self.get_blob(_check_digest(artifact_id, "artifact id"))
+        if verify and digest_bytes(data) != artifact_id:
+            raise CorruptError(f"artifact {artifact_id[:12]}: its manifest is corrupt (expected digest"
+                               f" {artifact_id}, found {digest_bytes(data)})")
         try:
             m = json.loads(data)
         except ValueError:
@@ -153,6 +221,14 @@ class Store:
         if not isinstance(m, dict) or "members" not in m:
             raise StoreError(f"artifact {artifact_id[:12]} is not a manifest")
         return m
+
+    def manifest_corrupt(self, artifact_id: str) -> bool:
+        """True when the artifact's manifest object exists but does not hold its bytes."""
+        try:
+            data = self.backend.read(_okey(_check_digest(artifact_id, "artifact id")))
+        except (FileNotFoundError, OSError):
+            return False
+        return digest_bytes(data) != artifact_id
 
     def intact(self, artifact_id: str) -> bool:
         """Manifest present and every member blob present with its recorded size."""
@@ -284,6 +360,16 @@ class StoredArtifact:
 
     def bytes(self, name: str) -> bytes:
         return self.store.get_blob(self.entry(name)["digest"])
+
+    def read_verified(self, name: str, label: str | None = None) -> bytes:
+        """A member's bytes, hashed while read (for what leaves the store: checkout, report)."""
+        e = self.entry(name)
+        return self.store.read_verified(e["digest"], self.what(name, label), e.get("size"))
+
+    def what(self, name: str, label: str | None = None) -> str:
+        """``artifact <label> (<id>) member '<name>'``: how errors name a member."""
+        who = f"{label} ({self.id[:12]})" if label and label != self.id else self.id[:12]
+        return f"artifact {who} member '{name}'"
 
     def array(self, name: str) -> np.ndarray:
         e = self.entry(name)

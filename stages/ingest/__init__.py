@@ -24,6 +24,7 @@ within ``AUDIO_SYNC_TOLERANCE_FRAMES``.
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import dataclass
 
@@ -79,13 +80,38 @@ class Layout:
     dropped: dict       # cam -> set of frames
 
 
-def _req(meta: dict, key: str, types, where: str):
+def _found(v) -> str:
+    return f"{v!r} ({type(v).__name__})"
+
+
+def _req(meta: dict, key: str, types, where: str, expected: str):
     if key not in meta:
         raise InputError(f"{where}: missing field '{key}'")
     v = meta[key]
     if not isinstance(v, types) or isinstance(v, bool):
-        raise InputError(f"{where}: field '{key}' has the wrong type ({type(v).__name__})")
+        raise InputError(f"{where}: field '{key}' must be {expected}, found {_found(v)}")
     return v
+
+
+def _opt_int(d: dict, key: str, default: int, where: str, field: str) -> int:
+    v = d.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise InputError(f"{where}: field '{field}' must be an integer, found {_found(v)}")
+    return v
+
+
+def _audio_meta(meta: dict, where: str) -> tuple[str, int]:
+    """capture.json ``audio``: (file, offset_samples), type-checked."""
+    a = meta.get("audio", {})
+    if a is None:
+        a = {}
+    if not isinstance(a, dict):
+        raise InputError(f"{where}: field 'audio' must be an object {{\"file\", \"offset_samples\"}},"
+                         f" found {_found(a)}")
+    rel = a.get("file", "audio.wav")
+    if not isinstance(rel, str) or not rel:
+        raise InputError(f"{where}: field 'audio.file' must be a file name, found {_found(rel)}")
+    return rel, _opt_int(a, "offset_samples", 0, where, "audio.offset_samples")
 
 
 def layout(raw, cfg: Config) -> Layout:
@@ -99,12 +125,17 @@ def layout(raw, cfg: Config) -> Layout:
         raise InputError(f"{where}: not valid JSON ({exc})") from None
     if not isinstance(meta, dict):
         raise InputError(f"{where}: expected a JSON object")
-    fps = float(_req(meta, "fps", (int, float), where))
-    n = int(_req(meta, "frame_count", int, where))
-    res = _req(meta, "resolution", list, where)
-    if fps <= 0 or n <= 0 or len(res) != 2 or not all(isinstance(x, int) and x > 0 for x in res):
-        raise InputError(f"{where}: fps and frame_count must be positive and resolution [W, H]")
-    cams_meta = _req(meta, "cameras", list, where)
+    fps = _req(meta, "fps", (int, float), where, "a number")
+    if not (math.isfinite(fps) and fps > 0):
+        raise InputError(f"{where}: field 'fps' must be positive, found {fps!r}")
+    fps = float(fps)
+    n = _req(meta, "frame_count", int, where, "an integer")
+    if n <= 0:
+        raise InputError(f"{where}: field 'frame_count' must be positive, found {n!r}")
+    res = _req(meta, "resolution", list, where, "[W, H] (a list of two positive integers)")
+    if len(res) != 2 or not all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in res):
+        raise InputError(f"{where}: field 'resolution' must be [W, H], two positive integers, found {res!r}")
+    cams_meta = _req(meta, "cameras", list, where, "a list of cameras")
     ids = []
     for i, c in enumerate(cams_meta):
         cid = c.get("id") if isinstance(c, dict) else c
@@ -118,7 +149,13 @@ def layout(raw, cfg: Config) -> Layout:
         raise InputError(f"{where}: field 'transfer' must be 'srgb' or 'linear', found {transfer!r}")
     dropped_meta = meta.get("dropped_frames", {}) or {}
     if not isinstance(dropped_meta, dict):
-        raise InputError(f"{where}: field 'dropped_frames' must map camera ids to frame lists")
+        raise InputError(f"{where}: field 'dropped_frames' must map camera ids to frame lists,"
+                         f" found {_found(dropped_meta)}")
+    _opt_int(meta, "bit_depth", 8, where, "bit_depth")
+    subject = meta.get("subject", "")
+    if not isinstance(subject, str):
+        raise InputError(f"{where}: field 'subject' must be a string, found {_found(subject)}")
+    _audio_meta(meta, where)
 
     by_cam: dict[str, list[str]] = {}
     for rel in raw.files():
@@ -140,8 +177,9 @@ def layout(raw, cfg: Config) -> Layout:
         names = by_cam[cid]
         vids = [x for x in names if x.lower().endswith(VIDEO_EXTS)]
         drop = dropped_meta.get(cid, [])
-        if not isinstance(drop, list) or not all(isinstance(f, int) for f in drop):
-            raise InputError(f"{where}: dropped_frames.{cid} must be a list of frame numbers")
+        if not isinstance(drop, list) or not all(isinstance(f, int) and not isinstance(f, bool) for f in drop):
+            raise InputError(f"{where}: field 'dropped_frames.{cid}' must be a list of frame numbers,"
+                             f" found {drop!r}")
         dropped[cid] = set(drop)
         if vids:
             if len(vids) > 1 or len(names) > 1:
@@ -252,9 +290,7 @@ def _check_video(raw, rel: str, cam: str, L: Layout, cfg: Config) -> None:
 def _audio(raw, L: Layout, cfg: Config):
     from capture_pipeline.exchange.audio import read_wav
 
-    a = L.meta.get("audio", {}) or {}
-    rel = a.get("file", "audio.wav") if isinstance(a, dict) else "audio.wav"
-    offset = int(a.get("offset_samples", 0)) if isinstance(a, dict) else 0
+    rel, offset = _audio_meta(L.meta, f"{raw.location}/capture.json")
     if not raw.exists(rel):
         raise InputError(f"{raw.location}/{rel}: audio file missing")
     samples, sr, depth = read_wav(raw.read_bytes(rel), f"{raw.location}/{rel}")

@@ -119,3 +119,40 @@ def test_stage_runs_through_the_engine(tmp_path):
     rig = view.json("rig.json")
     assert set(rig["cameras"]) == {"left", "right"}
     assert "colmap/cameras.txt" in view.members()
+
+
+_CHARUCO = {"type": "charuco", "squares_x": 12, "squares_y": 9, "square_mm": 30.0, "marker_mm": 22.0}
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("squares_x", 12.7, r"board.squares_x: expected an integer, found 12.7 \(float\)"),
+    ("squares_y", "9", r"board.squares_y: expected an integer, found '9' \(str\)"),
+    ("squares_x", True, r"board.squares_x: expected an integer, found True \(bool\)"),
+    ("squares_x", 2, r"board.squares_x: expected an integer >= 3 \(squares, not corners\), found 2"),
+    ("square_mm", "30", r"board.square_mm: expected a number, found '30' \(str\)"),
+    ("square_mm", 0, r"board.square_mm: expected a number > 0, found 0"),
+    ("marker_mm", "22", r"board.marker_mm: expected a number, found '22' \(str\)"),
+    ("dictionary", 5, r"board.dictionary: expected an ArUco dictionary name, found 5"),
+    ("legacy_pattern", "false", r"board.legacy_pattern: expected true or false, found 'false'"),
+    ("squares_x", None, r"board.squares_x: expected an integer, found None"),
+])
+def test_board_fields_are_type_checked_not_cut(tmp_path, key, value, match):
+    """squares_x = 12.7 used to become 12; every board field names itself and the value."""
+    sess = make_session(tmp_path)
+    _edit_session(sess, board={**_CHARUCO, key: value})
+    with pytest.raises(InputError, match=r"session.json board\." + match.split("board.", 1)[1]):
+        run({"session": DirFolder(sess)}, FAST)
+
+
+def test_missing_board_field_is_named(tmp_path):
+    sess = make_session(tmp_path)
+    _edit_session(sess, board={k: v for k, v in _CHARUCO.items() if k != "square_mm"})
+    with pytest.raises(InputError, match=r"session.json board.square_mm: required field is missing"):
+        run({"session": DirFolder(sess)}, FAST)
+
+
+def test_chart_must_be_an_object(tmp_path):
+    sess = make_session(tmp_path)
+    _edit_session(sess, chart="classic")
+    with pytest.raises(InputError, match=r"session.json: 'chart' must be an object .*found 'classic'"):
+        run({"session": DirFolder(sess)}, FAST)

@@ -4,6 +4,7 @@ and rejects broken ones with a message naming the camera, frame and rule."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -135,3 +136,45 @@ def test_decode_table_is_what_read_applies(transfer, dtype):
     np.testing.assert_array_equal(decode_table(dtype, transfer)[codes], to_linear(codes, transfer))
     with pytest.raises(ValueError, match="only uint8/uint16"):
         decode_table(np.float32, transfer)
+
+
+def _set_meta(**changes):
+    def mutate(cap):
+        m = json.loads((cap / "capture.json").read_text())
+        for k, v in changes.items():
+            if "." in k:
+                a, b = k.split(".")
+                m[a][b] = v
+            else:
+                m[k] = v
+        (cap / "capture.json").write_text(json.dumps(m))
+    return mutate
+
+
+@pytest.mark.parametrize("value", ["4634", "abc", 12.5, True, None])
+def test_audio_offset_must_be_an_integer(tmp_path, store, value):
+    """A string offset was taken as a number ("4634") or ended in a traceback ("abc")."""
+    _expect(tmp_path, store, r"capture.json: field 'audio.offset_samples' must be an integer, found "
+            + re.escape(repr(value)), _set_meta(**{"audio.offset_samples": value}))
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("resolution", ["256", 188], r"field 'resolution' must be \[W, H\], two positive integers, found \['256', 188\]"),
+    ("resolution", [32], r"field 'resolution' must be \[W, H\], two positive integers, found \[32\]"),
+    ("fps", "60", r"field 'fps' must be a number, found '60' \(str\)"),
+    ("fps", -1, r"field 'fps' must be positive, found -1"),
+    ("frame_count", 4.0, r"field 'frame_count' must be an integer, found 4.0 \(float\)"),
+    ("bit_depth", "8", r"field 'bit_depth' must be an integer, found '8' \(str\)"),
+    ("audio", "audio.wav", r"field 'audio' must be an object .*found 'audio.wav' \(str\)"),
+])
+def test_capture_json_fields_are_type_checked(tmp_path, store, key, value, match):
+    _expect(tmp_path, store, r"capture.json: " + match, _set_meta(**{key: value}))
+
+
+def test_not_a_wav_names_the_file_without_object_ids(tmp_path, store):
+    cap = make_capture(tmp_path / "cap")
+    (cap / "audio.wav").write_bytes(b"this is not a wav file" * 10)
+    with pytest.raises(InputError, match=r"audio.wav: not a readable WAV file \(.+\)") as e:
+        run_stage("ingest", {"capture": cap}, store)
+    msg = str(e.value)
+    assert "0x" not in msg and "object at" not in msg and "\n" not in msg, msg

@@ -84,3 +84,71 @@ def test_two_concurrent_runs_cooperate(tmp_path):
     # each chunk computed once: the second run waited on the lock and found the first's result
     ev = [json.loads(ln) for ln in (d / "logs" / "events.jsonl").read_text().splitlines()]
     assert len([e for e in ev if e["event"] == "stage_end" and e["node"] == "subject/s1/toy_frames"]) <= 2
+
+
+def _proc_table() -> dict[int, tuple[int, str]]:
+    """pid -> (parent pid, state) of every process (Linux /proc)."""
+    out = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat", "rb") as f:
+                    rest = f.read().rsplit(b")", 1)[1].split()
+            except (OSError, IndexError):
+                continue
+            out[int(name)] = (int(rest[1]), rest[0].decode())
+    return out
+
+
+def _descendants(pid: int) -> set[int]:
+    table = _proc_table()
+    found, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        for c, (pp, _) in table.items():
+            if pp == p and c not in found:
+                found.add(c)
+                todo.append(c)
+    return found
+
+
+def _alive(pid: int) -> bool:
+    st = _proc_table().get(pid)
+    return st is not None and st[1] not in ("Z", "X")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("how", ["pdeathsig", "watchdog"])
+def test_sigkill_of_a_process_run_leaves_no_worker(tmp_path, how):
+    """The process pool's workers (and multiprocessing's helper) used to outlive a SIGKILLed
+    parent for minutes; now they die with it: by the parent-death signal, and by the
+    watchdog alone where there is none (CAPTURE_PIPELINE_NO_PDEATHSIG)."""
+    d = toy_workspace(tmp_path / "ws", n_frames=40, chunk=2)
+    t = (d / "workspace.toml").read_text().replace("chunk_frames = 2", "chunk_frames = 2\nsleep = 0.5")
+    (d / "workspace.toml").write_text(t)
+    log = d / "logs" / "events.jsonl"
+    env = dict(_env(), **({"CAPTURE_PIPELINE_NO_PDEATHSIG": "1"} if how == "watchdog" else {}))
+    p = subprocess.Popen(_cmd(d, "process"), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    pids: set[int] = set()
+    try:
+        deadline = time.time() + 120
+        while not (log.exists() and '"chunk_done"' in log.read_text()):  # workers are computing chunks
+            assert p.poll() is None, "the run ended before it could be killed"
+            assert time.time() < deadline, "no chunk finished in 120 s"
+            time.sleep(0.05)
+        pids = _descendants(p.pid)
+        assert len(pids) >= 2, pids
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+        t0 = time.time()
+        while time.time() - t0 < 5 and any(_alive(x) for x in pids):
+            time.sleep(0.1)
+        left = sorted(x for x in pids if _alive(x))
+        assert not left, f"processes {left} outlived the killed run"
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        for x in pids:
+            if _alive(x):
+                os.kill(x, signal.SIGKILL)

@@ -338,3 +338,45 @@ def test_fmt_size():
     assert fmt_size(5 * 1024 ** 3) == "5.0 GiB"
     assert fmt_size(3 * 1024 ** 5) == "3072.0 TiB"
     assert fmt_size(None) == "\u2014"
+
+
+def test_a_failed_stage_is_red_with_its_error_and_log(toy, tmp_path):
+    """A stage whose last run raised used to show as "missing" with no error: the runner
+    records a stage_error event, status() reports "failed", and the report shows it red with
+    the error line and where the log is, until a later run finishes the stage."""
+    from capture_pipeline.engine import workspace as wsmod
+    from capture_pipeline.engine.events import EventLog
+    from capture_pipeline.engine.runner import Runner
+    from capture_pipeline.errors import InputError
+    from capture_pipeline.report.data import pages_from_status
+    from tests.conftest import toy_workspace
+
+    d = toy_workspace(tmp_path / "ws")
+    (d / "cap" / "c.bad").write_text("x")
+    log = d / "logs" / "events.jsonl"
+
+    def runner():  # as the CLI's run and report commands make it
+        return Runner(wsmod.load(d), events=EventLog(log, progress=False))
+
+    with pytest.raises(InputError, match="file 'c.bad' is marked bad"):
+        runner().run()
+    r = runner()
+    states = r.status()
+    by_ref = {s.node.ref: s for s in states}
+    assert by_ref["subject/s1/toy_source"].status == "failed"
+    assert by_ref["subject/s1/toy_source"].error.endswith("file 'c.bad' is marked bad")
+    assert by_ref["rig/r1/toy_rig"].status == "done"
+    pages = pages_from_status(r.store, states, {n: s.version for n, s in r.stages.items()})
+    out = tmp_path / "rep"
+    render_site(Site("t", list(r.stages), pages, workspace=str(d)), out)
+    page = page_of(out, "subject", "s1", "toy_source")
+    assert '<span class="badge status-failed">failed</span>' in page
+    assert "file &#39;c.bad&#39; is marked bad" in page
+    assert f"Log: <code>{log} (stage_error event of run " in page
+    index = (out / "index.html").read_text("utf-8")
+    assert '<td class="cell status-failed">' in index and "Failed stages" in index
+    assert "is marked bad" in index
+
+    (d / "cap" / "c.bad").unlink()
+    runner().run()
+    assert {s.status for s in runner().status()} == {"done"}
