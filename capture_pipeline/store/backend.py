@@ -6,7 +6,14 @@
   read-only.  Readers therefore never see a partial file, whenever a process dies.
 - :class:`FsspecBackend`: any fsspec filesystem (``s3://``, ``gs://``, ``memory://``).
   Objects are create-only; mutable keys (refs) are single PUTs, which object stores make
-  atomic.
+  atomic.  On ``s3://`` a create is a conditional PUT (``If-None-Match: *``): of two
+  writers racing for one key exactly one wins and the other is told, and S3 stores a PUT
+  only once its whole body has arrived (``Content-Length``, and the CRC32 checksum botocore
+  sends), so a dropped connection leaves no object.  Elsewhere a create is fsspec's
+  exists-then-write, which two writers can race (harmless for ``objects/``: both write the
+  same bytes under a digest).  Listings are not cached: other processes write the store too.
+  The endpoint and credentials come from botocore's own settings (``AWS_ENDPOINT_URL``,
+  ``AWS_ACCESS_KEY_ID`` ..., ``~/.aws``); see docs/ARCHITECTURE.md, "The store".
 
 ``create`` never rewrites a key; the store rewrites a damaged object (wrong size, or bytes
 that do not hash to its name) with ``replace(key, data, readonly=True)``, atomically too.
@@ -128,42 +135,63 @@ class LocalBackend:
         return str(self._p(key))
 
 
+#: fsspec protocols whose ``pipe_file(mode="create")`` is an atomic conditional PUT.
+CONDITIONAL_CREATE = ("s3", "s3a")
+
+
 class FsspecBackend:
-    """A store on any fsspec filesystem; test it with ``memory://``."""
+    """A store on any fsspec filesystem; test it with ``memory://``.  ``storage_options``
+    go to the filesystem (e.g. ``endpoint_url=`` for s3fs)."""
 
     def __init__(self, url: str, **storage_options):
         import fsspec
 
         self.url = url
+        storage_options.setdefault("use_listings_cache", False)  # other processes write too
         self.fs, root = fsspec.core.url_to_fs(url, **storage_options)
         self.root = root.rstrip("/")
+        protocols = (self.fs.protocol,) if isinstance(self.fs.protocol, str) else tuple(self.fs.protocol)
+        #: True when two writers of one key cannot both win (see :meth:`create`)
+        self.atomic_create = any(p in CONDITIONAL_CREATE for p in protocols)
 
     def _p(self, key: str) -> str:
         return f"{self.root}/{key}"
 
     def exists(self, key: str) -> bool:
-        return self.fs.exists(self._p(key))
+        return self.size(key) is not None
 
     def size(self, key: str) -> int | None:
+        p = self._p(key)
         try:
-            return int(self.fs.size(self._p(key)))
+            if self.atomic_create:  # one HEAD: a key is never a folder, so no listing when it is absent
+                bucket, k, _ = self.fs.split_path(p)
+                return int(self.fs.call_s3("head_object", Bucket=bucket, Key=k)["ContentLength"])
+            return int(self.fs.size(p))
         except FileNotFoundError:
             return None
 
     def read(self, key: str) -> bytes:
+        if self.atomic_create:  # one GET (s3fs would first HEAD, and list when the key is absent)
+            return self.fs.cat_file(self._p(key), max_concurrency=1)
         return self.fs.cat_file(self._p(key))
 
     def open(self, key: str) -> BinaryIO:
         return self.fs.open(self._p(key), "rb")
 
     def create(self, key: str, data: bytes, readonly: bool = True) -> bool:
+        """Write ``key`` unless it exists; True when this call wrote it.  On s3 the write is
+        a conditional PUT, so a writer that lost a race is told (False) and the object holds
+        the winner's bytes whole; on other filesystems it is exists-then-write (racy)."""
         p = self._p(key)
-        if self.fs.exists(p):
+        if self.exists(key):  # a HEAD: no upload of bytes that are there already
             return False
         try:
-            with self.fs.open(p, "xb") as f:  # create-only where the filesystem supports it
-                f.write(bytes(data))
-        except (FileExistsError, ValueError, NotImplementedError, TypeError):
+            self.fs.pipe_file(p, bytes(data), mode="create")
+        except FileExistsError:
+            return False
+        except TypeError:  # an fsspec whose pipe_file has no ``mode`` (before 2024.12): exists-then-write
+            if self.atomic_create:
+                raise
             if self.fs.exists(p):
                 return False
             self.fs.pipe_file(p, bytes(data))
@@ -180,9 +208,11 @@ class FsspecBackend:
 
     def list(self, prefix: str) -> Iterator[str]:
         base = self._p(prefix)
-        if not self.fs.exists(base):
+        try:
+            found = self.fs.find(base)
+        except FileNotFoundError:
             return
-        for full in self.fs.find(base):
+        for full in found:
             full = full.lstrip("/") if not self.root.startswith("/") else full
             rel = full[len(self.root) + 1:] if full.startswith(self.root) else full
             yield rel.lstrip("/")
