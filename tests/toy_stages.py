@@ -3,18 +3,21 @@
 ``toy_source`` (subject level, raw ``capture``): reads every file of the raw folder and
 stores a per-file digest table.  ``toy_frames`` (chunked over ``n_frames`` from the
 config): per chunk a deterministic array from a seeded Generator keyed by the frame
-numbers and the upstream id.  ``toy_sum`` reduces ``toy_frames``.  ``toy_rig`` is a rig
+numbers and the upstream id (``$TOY_TRACK_S`` set: in-task progress lines every that many
+seconds, logging only).  ``toy_sum`` reduces ``toy_frames``.  ``toy_rig`` is a rig
 level stage consumed by ``toy_sum``.
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from capture_pipeline.engine.progress import track
 from capture_pipeline.engine.registry import register
 from capture_pipeline.engine.stage import Chunked, Input, Raw, Result, Stage, field_doc
 from capture_pipeline.errors import InputError
@@ -62,6 +65,10 @@ def run_frames_chunk(inputs, cfg, frames: range):
     arr = rng.standard_normal((len(frames), cfg.size)).astype(np.float32)
     if cfg.sleep:
         time.sleep(cfg.sleep)
+    # in-task progress lines, every TOY_TRACK_S seconds when set (logging only: ids unchanged)
+    for _ in track(frames, f"toy_frames frames {frames.start}-{frames.stop - 1}",
+                   every_s=float(os.environ.get("TOY_TRACK_S", "inf"))):
+        pass
     out.array(f"frames/{frames.start:06d}", arr, units="au")
     return out
 

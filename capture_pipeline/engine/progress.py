@@ -3,9 +3,11 @@
 The runner shows progress per chunk (a rich bar on a terminal, log lines otherwise);
 a chunk of 60 frames at 8K can take minutes, so stages wrap their per-frame loop in
 :func:`track`, which logs ``<label>: <done>/<total> <unit> (<rate>)`` at most every
-``every_s`` seconds, from whichever process runs the task (worker processes log to
-stderr, see :func:`capture_pipeline.engine.executors._worker_init`).  Logging only: results
-never depend on it.
+``every_s`` seconds, from whichever process runs the task (process-pool workers log to
+stderr, see :func:`capture_pipeline.engine.executors._worker_init`; Dask workers, local or
+remote, forward the records to the client, which prints them, see
+:class:`capture_pipeline.engine.executors.DaskExecutor`).  Logging only: results never
+depend on it.
 """
 
 from __future__ import annotations
