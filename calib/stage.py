@@ -25,7 +25,7 @@ from calib import colour as col
 from calib import report as rep
 from calib.intrinsics import MODELS
 from calib.solve import CameraFailed, DisconnectedCameras, RigSolution, solve_rig
-from calib.targets import BoardSpec, detect
+from calib.targets import SQUARE_PX_UPSCALE, BoardSpec, detect, imaged_square_px, min_square_px, square_px
 from calib.uncertainty import projection_difference_implied, projection_uncertainty_frames
 from capture_pipeline import thresholds as TH
 from capture_pipeline.engine.registry import register
@@ -194,17 +194,68 @@ def detect_session(folder, session: dict, config: Config):
         else:
             rejected.append((cam, pose, d.reason))
     empty = [cams[c] for c in dets if not dets[c]]
+    board = (f"(type {spec.type}, {spec.squares_x}x{spec.squares_y} squares, {spec.dictionary}, "
+             f"square {spec.square_mm} mm, marker {spec.marker_mm} mm)")
     if len(empty) == len(cams):
-        reasons = sorted({r for _, _, r in rejected})
+        reasons = "; ".join(sorted({r for _, _, r in rejected})[:3])
+        small, note = _square_size_note(folder, spec, (W, H), [(cam, rel) for _, cam, _, rel in jobs], {})
+        if small:
+            raise InputError(f"cameras {', '.join(empty)}: the board was not detected in any image: {note}; "
+                             f"board spec {board}: {reasons}")
         raise InputError(f"cameras {', '.join(empty)}: the board was not detected in any image; check the board spec "
-                         f"(type {spec.type}, {spec.squares_x}x{spec.squares_y} squares, {spec.dictionary}, "
-                         f"square {spec.square_mm} mm, marker {spec.marker_mm} mm): {'; '.join(reasons[:3])}")
+                         f"{board}: {reasons}; {note}")
     for c in dets:
         if len(dets[c]) < config.min_views:
             why = sorted({r for cam, _, r in rejected if cam == cams[c]})
+            mine = [(cam, rel) for ci, cam, _, rel in jobs if ci == c]
+            _, note = _square_size_note(folder, spec, (W, H), mine, dets[c])
             raise InputError(f"camera {cams[c]}: board found in {len(dets[c])} of {counts[cams[c]]} images, need "
-                             f"{config.min_views} ({'; '.join(why[:3]) or 'no reason'})")
+                             f"{config.min_views} ({'; '.join(why[:3]) or 'no reason'}); {note}")
     return dets, rejected, counts
+
+
+#: Board images :func:`_square_size_note` measures (spread over the cameras): ~0.1-0.2 s
+#: each at 1/16 scale with the upscaled retries, ~1 s for a 640x480 chessboard not found.
+SQUARE_SAMPLE_IMAGES = 4
+
+
+def _square_size_note(folder, spec: BoardSpec, size: tuple[int, int], images: list, found: dict
+                      ) -> tuple[bool, str]:
+    """``(too_small, sentence)``: how many pixels a board square spans in these images
+    (from the accepted detections ``found`` {pose: (ids, corners)}, else measured by
+    calib.targets.square_px on up to SQUARE_SAMPLE_IMAGES of ``images`` [(cam, rel)]) and
+    what the detector needs (calib.targets.min_square_px)."""
+    need = min_square_px(spec, size)
+    kind = "ChArUco" if spec.type == "charuco" else "chessboard"
+    sizes = [imaged_square_px(spec, ids, px) for ids, px in found.values()]
+    how, sample = f"in the {len(sizes)} accepted detection(s)", []
+    if not sizes:
+        by_cam: dict[str, list] = {}
+        for cam, rel in images:
+            by_cam.setdefault(cam, []).append(rel)
+        order = [rel_list[k] for k in range(max(map(len, by_cam.values()), default=0))
+                 for rel_list in by_cam.values() if k < len(rel_list)]
+        sample = order[:SQUARE_SAMPLE_IMAGES]
+        for rel in sample:
+            cam = next(c for c, r in images if r == rel)
+            img = _decode(folder, rel, cam)
+            if img.ndim == 3:
+                img = np.ascontiguousarray(img[..., :3][..., ::-1])
+            s = square_px(img, spec)
+            if s is not None:
+                sizes.append(s)
+        how = f"measured in {len(sizes)} of {len(sample)} sampled images, upscaled where needed"
+    if not sizes:
+        return False, (f"the {kind} detector found no board, nor in {len(sample)} of the images upscaled up to "
+                       f"{max(SQUARE_PX_UPSCALE[spec.type])}x; "
+                       f"it needs squares of >= {need:.0f} px in the image")
+    sq = float(np.median(sizes))
+    if sq < need:
+        return True, (f"its squares span about {sq:.1f} px in these images ({how}), the {kind} detector needs "
+                      f">= {need:.0f} px (thresholds.CALIB_{spec.type.upper()}_MIN_SQUARE_PX): capture at a higher "
+                      f"resolution or with a bigger or closer board, so that squares are {need / sq:.1f}x "
+                      f"larger (for `capture-pipeline synth`: a {need / sq:.1f}x larger --scale)")
+    return False, f"its squares span about {sq:.1f} px in these images ({how}; the detector needs >= {need:.0f} px)"
 
 
 def _median_depth(sol: RigSolution, c: int, obj: np.ndarray) -> float:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from capture_pipeline import thresholds as TH
 from capture_pipeline.errors import InputError
 
 
@@ -185,6 +186,52 @@ def detect(img: np.ndarray, spec: BoardSpec, *, min_corners: int = 8, subpix_hal
     if spec.type == "chessboard":
         return _detect_chessboard(grey, spec, subpix_half_window, homography_tol)
     return _detect_charuco(grey, spec, min_corners, subpix_half_window, homography_tol, marker_tol)
+
+
+def min_square_px(spec: BoardSpec, image_size: tuple[int, int]) -> float:
+    """Smallest board square (side, px) that :func:`detect` finds in ``image_size`` (W, H)
+    images: the measured limit (thresholds.CALIB_CHARUCO_MIN_SQUARE_PX /
+    CALIB_CHESSBOARD_MIN_SQUARE_PX), and for ChArUco boards OpenCV's own: marker candidates
+    whose perimeter is under ``minMarkerPerimeterRate`` (0.03) x the image's larger side are
+    skipped (it binds on large images: 46 px squares at 4096 px for 2/3-square markers)."""
+    if spec.type == "chessboard":
+        return float(TH.CALIB_CHESSBOARD_MIN_SQUARE_PX)
+    rate = cv2.aruco.DetectorParameters().minMarkerPerimeterRate
+    return float(max(TH.CALIB_CHARUCO_MIN_SQUARE_PX,
+                     rate * max(image_size) / 4.0 * spec.square_mm / spec.marker_mm))
+
+
+#: Upscaling factors :func:`square_px` tries in turn (on the simulator's 1/16-scale session,
+#: 13-18 px squares, 1x, 2x or 3x found the board in 9 of 12 images, within 1 px of the
+#: true square size).  A chessboard is not retried as it is (nothing was skipped: no marker
+#: check), and a failing findChessboardCorners takes ~1 s on a 2x 640x480 image.
+SQUARE_PX_UPSCALE = {"charuco": (1, 2, 3, 4), "chessboard": (2,)}
+#: ...as long as the upscaled image stays under this many pixels (a 1/8-scale 512x375
+#: image is tried up to 4x, a 1/4-scale one up to 2x, larger ones as they are: a detection
+#: attempt on 4 MP takes ~0.3 s, and a board whose squares are under 28 px in a large
+#: image is a small board, not a low resolution).
+SQUARE_PX_MAX_PIXELS = 4_000_000
+
+
+def square_px(img: np.ndarray, spec: BoardSpec) -> float | None:
+    """Side (px) of the board's squares in ``img``, or None when no board is found: the
+    corners' image scale x ``square_mm``, from :func:`detect` without the marker-corner
+    check on the image upscaled (bicubic) by the first of :data:`SQUARE_PX_UPSCALE` that
+    finds it, so that boards too small to calibrate with are still measured."""
+    grey = to_grey8(img)
+    for k in SQUARE_PX_UPSCALE[spec.type]:
+        if k > 1 and k * k * grey.size > SQUARE_PX_MAX_PIXELS:
+            break
+        g = grey if k == 1 else cv2.resize(grey, None, fx=k, fy=k, interpolation=cv2.INTER_CUBIC)
+        d = detect(g, spec, marker_tol=np.inf)
+        if d.ok:
+            return imaged_square_px(spec, d.ids, d.corners) / k
+    return None
+
+
+def imaged_square_px(spec: BoardSpec, ids: np.ndarray, corners: np.ndarray) -> float:
+    """Mean side (px) of the board's squares in a detection (``ids``, ``corners``)."""
+    return float(_pixels_per_mm(spec.object_points()[ids, :2], corners) * spec.square_mm)
 
 
 #: Largest cornerSubPix half window as a fraction of the clear distance from a corner to

@@ -37,6 +37,25 @@ CALIB_DE_REFERENCE_MAX = 1.5
 CALIB_DE_BETWEEN_MAX = 1.0
 #: Minimum fraction of a camera's board images that must give a usable detection.
 CALIB_MIN_DETECTION_FRACTION = 0.3
+#: Smallest board square (side, px in the image) at which ``calib.targets.detect`` finds a
+#: ChArUco board (markers 2/3 of a square, DICT_5X5_250, the stage's default config).
+#: Measured on the simulator's session (seed 1, 6 cameras, the 139 board views of the
+#: shared poses, rendered at 1/16, 3/32, 7/64 and 1/8 scale; square size from the true
+#: projection): no view with squares under 26 px was accepted (0 of 281; 1/16 scale, median
+#: 14 px, and 3/32, median 21.5 px, give 0 of 139 each), 26-28 px 2 of 29, 28-30 px 21 of 42,
+#: 30-32 px 17 of 19, 32 px and up 23 of 24.  OpenCV's CharucoDetector alone decodes the
+#: markers from 18-20 px (10 of 24; 20-22 px 35 of 49, all from 22 px): what rejects the
+#: views between 20 and 28 px is the marker-corner check (``marker_tol`` x a square, 0.74 px
+#: at 21 px, below the ArUco corners' own error at that size).  At 1/8 scale, the demo's,
+#: the squares' median is 28-29 px and every camera keeps >= 5 views above this.
+CALIB_CHARUCO_MIN_SQUARE_PX = 28.0
+#: The same for plain chessboards (``cv2.findChessboardCorners``): synthetic 12x9 boards
+#: rotated by up to 20 deg, 1 % noise, 10 per size: found 7 of 10 at 7 px squares, 10 of 10
+#: from 8 px.
+CALIB_CHESSBOARD_MIN_SQUARE_PX = 8.0
+#: A camera needs this many board views whose squares reach the size above for the
+#: simulator to call its session calibratable (the calibrate stage's ``min_views``).
+CALIB_MIN_VIEWS = 4
 # Acceptance on the synthetic 24-camera rig at 1/4 scale, noise on (issue 4 "Must show";
 # tests/calib/test_synthetic_rig.py).  The simulator's sensor noise and 2x2 supersampled
 # board rendering leave sub-pixel detectors ~0.1-0.2 px of corner noise, so:
@@ -80,3 +99,18 @@ TEXTURE_FLICKER_RATIO_MAX = 1.2
 #: QA warning: a LightStage head should leave fewer than 40% of the template's island
 #: texels unseen (back of the head under hair, mouth interior, eyeball leftovers).
 TEXTURE_MIN_OBSERVED = 0.6
+
+# ---------------------------------------------------------------- track: blink closure
+# (stages/track/blink.py; tests/stages/track/test_blink.py, issue 12)
+#: |correlation| of the fused eye-closure measure with the true blink weight, per eye
+#: (issue 12 measured -0.91..-0.96 with four frontal cameras; 0.85 leaves room for a take
+#: whose only blinks are the fastest, 7-8 frames).
+TRACK_BLINK_MIN_CORRELATION = 0.85
+#: A closure weight at or above this counts as a detected closure (half closed).
+TRACK_BLINK_CLOSED_WEIGHT = 0.5
+#: Every frame whose true blink weight is at least this must be detected closed (issue 12
+#: measured detection from true weights 0.5-0.7).
+TRACK_BLINK_DETECT_FROM_WEIGHT = 0.7
+#: Largest closure weight allowed on an open frame (true weight 0): below
+#: TRACK_BLINK_CLOSED_WEIGHT, so no false closure, with room for the landmarks' noise.
+TRACK_BLINK_OPEN_MAX_WEIGHT = 0.3

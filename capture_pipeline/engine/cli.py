@@ -55,6 +55,9 @@ def init(root: Path = typer.Argument(..., help="workspace folder to create"),
          meshes: Optional[Path] = typer.Option(None, help="an external mesh sequence for that subject"),
          rig_dir: Optional[Path] = typer.Option(None, "--rig-dir",
                                                 help="an exported rig to import instead of calibrating"),
+         gt_textures: Optional[Path] = typer.Option(
+             None, "--gt-textures", help="ground-truth textures <frame>.exr for that subject (a synthetic "
+             "capture's OUT/gt/textures): the texture report adds error maps and PSNR/SSIM"),
          force: bool = typer.Option(False, help="overwrite an existing workspace.toml")):
     """Create a workspace (workspace.toml) and say what to run next."""
     from capture_pipeline.engine import workspace as wsmod
@@ -68,6 +71,11 @@ def init(root: Path = typer.Argument(..., help="workspace folder to create"),
             subjects["subj01"]["rig"] = "rig01"
         if meshes:
             subjects["subj01"]["meshes"] = str(meshes.absolute())
+        if gt_textures:
+            subjects["subj01"]["gt_textures"] = str(gt_textures.absolute())
+    elif meshes or gt_textures:
+        raise ConfigError(f"init: --{'meshes' if meshes else 'gt-textures'} belongs to a subject: "
+                          "expected --capture too")
     p = wsmod.init(root, rigs, subjects, force=force)
     _echo(f"wrote {p}\nnext: capture-pipeline run --workspace {root}")
 

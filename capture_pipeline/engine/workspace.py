@@ -206,7 +206,7 @@ def init(root: str | os.PathLike, rigs: dict[str, dict] | None = None,
         stxt += f"[subjects.{sid}]\n" + "".join(f"{k} = {q(v)}\n" for k, v in t.items()) + "\n"
     if not subjects:
         stxt = ('# [subjects.subj01]\n# capture = "path/to/capture"\n# rig = "rig01"\n'
-                '# meshes = "path/to/meshes"\n\n')
+                '# meshes = "path/to/meshes"\n# gt_textures = "path/to/gt/textures"\n\n')
     def val(v) -> str:
         if isinstance(v, bool):
             return "true" if v else "false"

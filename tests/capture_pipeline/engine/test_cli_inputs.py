@@ -41,3 +41,24 @@ def test_init_refuses_paths_that_do_not_exist(tmp_path):
     line = _one_error_line(p)
     assert "not written: [subjects.subj01].capture (--capture): path" in line and "nope' does not exist" in line
     assert not (tmp_path / "w" / "workspace.toml").exists()
+
+
+def test_init_gt_textures_writes_the_subjects_key(tmp_path):
+    """`init --gt-textures DIR` puts the subject's `gt_textures` (the texture stage's
+    optional ground truth) in workspace.toml, absolute, and the workspace loads with it;
+    a folder that does not exist is refused like every other path."""
+    import tomllib
+
+    from capture_pipeline.engine import workspace as wsmod
+
+    cap, gt = tmp_path / "cap", tmp_path / "gt" / "textures"
+    cap.mkdir()
+    gt.mkdir(parents=True)
+    p = cli("init", tmp_path / "w", "--capture", cap, "--gt-textures", gt)
+    assert p.returncode == 0, p.stdout + p.stderr
+    doc = tomllib.loads((tmp_path / "w" / "workspace.toml").read_text())
+    assert doc["subjects"]["subj01"]["gt_textures"] == str(gt.absolute())
+    assert wsmod.load(tmp_path / "w").subjects["subj01"].raws["gt_textures"] == gt.absolute()
+    p = cli("init", tmp_path / "w2", "--capture", cap, "--gt-textures", tmp_path / "nope")
+    assert p.returncode == 2
+    assert "[subjects.subj01].gt_textures (--gt-textures): path" in _one_error_line(p)
