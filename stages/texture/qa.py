@@ -51,6 +51,11 @@ def above(alpha: np.ndarray, x: float) -> np.ndarray:
     return alpha.view(np.uint16) >= thr.view(np.uint16)
 
 
+def _defined(v):
+    """``v``, or None where it is a NaN float (JSON has no NaN)."""
+    return None if isinstance(v, (float, np.floating)) and np.isnan(v) else v
+
+
 def qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
              ms: MeshSequence, f: int) -> None:
     """Seam and interior steps (``qa/frame.json``) and the 100% crops
@@ -65,8 +70,11 @@ def qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
     # row below it (8 M texel pairs at 8K)
     stride = max(1, R // 1024)
     full = inside & above(planes[3], 0.999)
-    res.json("qa/frame.json", {"frame": f, "seam": sr, "interior_step": interior_step(
-        planes[:3], full, channels_first=True, row_stride=stride)})
+    step = interior_step(planes[:3], full, channels_first=True, row_stride=stride)
+    # a tiny texture or capture can leave no seam sample or no fully covered texel: the
+    # measure is then not defined (NaN), stored as null and shown as not measured
+    res.json("qa/frame.json", {"frame": f, "seam": {k: _defined(v) for k, v in sr.items()},
+                               "interior_step": _defined(step)})
     for name, (u, v) in CROPS.items():
         res.array(f"qa/crops/{name}.npy", crop(planes, u, v, 256).astype(np.float16),
                   units="linear RGB")

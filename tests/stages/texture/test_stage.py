@@ -409,3 +409,15 @@ def test_coverage_threshold_on_half_bits_equals_the_float_compare():
     alpha = np.arange(0x7C00, dtype=np.uint16).view(np.float16)
     for x in (0.999, 0.5, 0.99951171875, 1e-3):
         assert np.array_equal(above(alpha, x), alpha > x), x
+
+
+def test_unmeasurable_seam_qa_is_null_not_a_crash(tmp_path):
+    """Three cameras at 1/32 scale leave the QA frame without a fully covered texel at a
+    seam: the seam measure is undefined (NaN), which JSON cannot hold.  The stage must
+    still finish, with the measure stored as null (shown as not measured) and the
+    texture itself written."""
+    root = _synth(frames=2, scale=0.03125, cameras=3, seed=1, texture_size=256)
+    view = run_stage("texture", _raws(root), Store(str(tmp_path / "store")), overrides=OV)
+    m = view.manifest["qa"]["metrics"]
+    assert m["seam_ratio"]["value"] is None and m["seam_ratio"]["ok"] is None
+    assert view.entry("textures/000001.exr")["size"] > 0
