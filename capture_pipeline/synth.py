@@ -194,16 +194,25 @@ def synth(out: Path, frames: int = typer.Option(60, help="frames to render"),
                                       help="neutral face, no blinks, head still: frames differ by sensor noise only"),
           calib_views: int = typer.Option(0, "--calib-views",
                                           help="board views per camera in the calibration session "
-                                               "(0: shared poses only; 80: what pins down the lens edges)")):
+                                               "(0: shared poses only; 80: what pins down the lens edges)"),
+          offset_mm: float = typer.Option(1.75, "--offset-mm",
+                                          help="RMS (mm) of the subject's shape offset outside the identity "
+                                               "basis (0: the ground truth lies in the template's span)"),
+          soft_tissue_mm: float = typer.Option(1.0, "--soft-tissue-mm",
+                                               help="largest per-frame soft-tissue motion outside the 53 "
+                                                    "expressions (mm; 0: off)")):
     """Render a synthetic LightStage capture (OUT/capture), its calibration session
     (OUT/session) and ground truth (OUT/gt, with the true rig OUT/gt/rig.json)."""
     check_arguments(out, frames, scale, cameras, texture_size, specular, audio, calib_views)
+    for name, v in (("--offset-mm", offset_mm), ("--soft-tissue-mm", soft_tissue_mm)):
+        if not v >= 0:
+            raise ConfigError(f"synth: {name} must be >= 0 (mm), got {v}")
     warning = calibration_warning(scale, cameras, seed, calib_views)
     if warning:
         log.warning("synth: %s", warning)
     summary = render(out, frames=frames, scale=scale, cameras=cameras, seed=seed, audio=audio,
                      texture_size=texture_size, specular=specular, vignetting=vignetting,
-                     static=static, calib_views=calib_views)
+                     static=static, calib_views=calib_views, offset_mm=offset_mm, soft_tissue_mm=soft_tissue_mm)
     if warning and isinstance(summary, dict):
         summary["warnings"] = [warning]
     _echo(json.dumps(summary, indent=2, default=str) if summary else str(out))
