@@ -6,7 +6,8 @@ import importlib
 import sys
 import traceback
 
-MODULES = ["bench.bench_engine", "bench.bench_synth", "bench.bench_calib", "bench.bench_texture"]
+MODULES = ["bench.bench_engine", "bench.bench_synth", "bench.bench_calib", "bench.bench_texture",
+           "bench.bench_subject"]
 
 
 def main() -> int:
