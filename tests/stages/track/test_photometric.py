@@ -152,8 +152,9 @@ def test_refinement_from_the_previous_true_mesh_approaches_the_true_frame(cap, s
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="issue 12's 0.1 mm median on the hardest speech frames: measured "
-                                        "0.12-0.13 mm (data-term bias from frame 0's appearance, lips)")
+@pytest.mark.xfail(strict=True, reason="issue 12's 0.1 mm median on the hardest speech frames: measured 0.087 and "
+                                       "0.132 mm (data-term bias from frame 0's appearance, lips); strict, so the "
+                                       "day it passes the mark must go")
 def test_refinement_meets_the_issue_median_bound(speech_results):
     for r in speech_results:
         assert np.median(r["end"]) <= MEDIAN_MM, f"frame {r['frame']}: median {np.median(r['end']):.3f} mm"
