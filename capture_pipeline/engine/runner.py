@@ -30,7 +30,7 @@ from capture_pipeline.engine.events import EventLog
 from capture_pipeline.engine.executors import Executor, SerialExecutor, iter_chunks
 from capture_pipeline.engine.memo import StoreMemo
 from capture_pipeline.engine.plan import Node, Planner, action_key, provenance
-from capture_pipeline.engine.stage import Inputs, config_from_dict
+from capture_pipeline.engine.stage import PREVIOUS_CHUNK, Inputs, config_from_dict
 from capture_pipeline.engine.workspace import Owner, Workspace
 from capture_pipeline.errors import ConfigError, PipelineError, StageError
 from capture_pipeline.store import Store, locks, open_store
@@ -149,6 +149,8 @@ class _Running:
     chunk_ids: list[str | None] | None = None   # chunked stages only
     config: Any = None                          # chunked: for finalize
     inputs: Inputs | None = None                # chunked: for finalize
+    ranges: list | None = None                  # chunked: the frame ranges
+    carry: bool = False                         # Chunked(carry=True): one chunk at a time
 
 
 class Runner:
@@ -313,39 +315,47 @@ class Runner:
                     raise
                 size = int(getattr(cfg, "chunk_frames", 0) or st.chunked.chunk_frames)
                 ranges = list(iter_chunks(nf, size))
-                for ci, r in enumerate(ranges):
-                    ck = action_key(st, params, ins, (r.start, r.stop))
-                    tasks.append(Task(self.store.url, st.name, st.module, params, ins, ck,
-                                      (r.start, r.stop), forced, run, f"{n.ref} frames {r.start}-{r.stop - 1}"))
-                    owners.append((n, ci))
+                carry = bool(getattr(st.chunked, "carry", False))
                 running[n] = _Running(n, key, params, ins, time.time(), len(ranges), forced,
-                                      [None] * len(ranges), cfg, inputs)
+                                      [None] * len(ranges), cfg, inputs, ranges, carry)
+                for ci in range(1 if carry and ranges else len(ranges)):
+                    tasks.append(self._chunk_task(running[n], ci))
+                    owners.append((n, ci))
                 ev.start_progress(n.ref, len(ranges))
         if not running:
             return
         counts: dict[Node, int] = {}
-        by_key = {t.key: owners[i][0] for i, t in enumerate(tasks)}
-        try:
-            for i, (aid, timings, cached) in self.executor.map(execute, tasks):
-                n, ci = owners[i]
-                counts[n] = counts.get(n, 0) + 1
-                r = running[n]
-                if ci is None:
-                    done[n] = aid
-                    if cached:
-                        self._cached(r, aid)
+        while tasks:
+            # carried chunks (Chunked(carry=True)) follow their predecessor: one round per
+            # chunk of the longest chain; every other task runs in the first round
+            following: list[Task] = []
+            next_owners: list[tuple[Node, int | None]] = []
+            by_key = {t.key: owners[i][0] for i, t in enumerate(tasks)}
+            try:
+                for i, (aid, timings, cached) in self.executor.map(execute, tasks):
+                    n, ci = owners[i]
+                    counts[n] = counts.get(n, 0) + 1
+                    r = running[n]
+                    if ci is None:
+                        done[n] = aid
+                        if cached:
+                            self._cached(r, aid)
+                        else:
+                            self._finish(r, aid, timings)
                     else:
-                        self._finish(r, aid, timings)
-                else:
-                    r.chunk_ids[ci] = aid  # type: ignore[index]
-                    ev.emit("chunk_done", node=n.ref, chunk=list(tasks[i].chunk), artifact=aid,
-                            timings=timings, **({"cached": True} if cached else {}))
-                    ev.advance(n.ref, counts[n], r.n_tasks)
-        except Exception as exc:
-            failed = by_key.get(getattr(exc, "task_key", None))
-            if failed is not None:
-                self._failed(failed, exc)
-            raise
+                        r.chunk_ids[ci] = aid  # type: ignore[index]
+                        ev.emit("chunk_done", node=n.ref, chunk=list(tasks[i].chunk), artifact=aid,
+                                timings=timings, **({"cached": True} if cached else {}))
+                        ev.advance(n.ref, counts[n], r.n_tasks)
+                        if r.carry and ci + 1 < len(r.ranges):  # type: ignore[arg-type]
+                            following.append(self._chunk_task(r, ci + 1))
+                            next_owners.append((n, ci + 1))
+            except Exception as exc:
+                failed = by_key.get(getattr(exc, "task_key", None))
+                if failed is not None:
+                    self._failed(failed, exc)
+                raise
+            tasks, owners = following, next_owners
         for n, r in running.items():
             if r.chunk_ids is not None:
                 try:
@@ -353,6 +363,19 @@ class Runner:
                 except Exception as exc:
                     self._failed(n, exc)
                     raise
+
+    def _chunk_task(self, r: _Running, ci: int) -> Task:
+        """The task of chunk ``ci`` of a chunked node; a carried chunk's inputs name its
+        predecessor's artifact (:data:`PREVIOUS_CHUNK`), so its action key does too."""
+        st = self.stages[r.node.stage]
+        rg = r.ranges[ci]  # type: ignore[index]
+        ins = r.ins
+        if r.carry:
+            prev = r.chunk_ids[ci - 1] if ci else None  # type: ignore[index]
+            ins = {**ins, PREVIOUS_CHUNK: None if prev is None else ["artifact", prev, ""]}
+        ck = action_key(st, r.params, ins, (rg.start, rg.stop))
+        return Task(self.store.url, st.name, st.module, r.params, ins, ck, (rg.start, rg.stop), r.forced,
+                    (os.getpid(), self.events.run_id), f"{r.node.ref} frames {rg.start}-{rg.stop - 1}")
 
     def _failed(self, n: Node, exc: BaseException) -> None:
         """Record a node's failure (the report and ``status`` show it as failed)."""

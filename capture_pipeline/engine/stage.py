@@ -81,12 +81,24 @@ class Chunked:
     are unique across chunks (e.g. ``textures/000123.exr``); ``finalize(inputs, config,
     chunks)`` gets :class:`ArtifactView` s of the chunk artifacts in frame order and
     returns the summary members and metrics.  The stage's artifact holds the union.
+
+    ``carry``: the chunks run in frame order, each one given the previous chunk's
+    artifact as the input slot :data:`PREVIOUS_CHUNK` (None for the first), so a chunk
+    starts from the state its predecessor left (the track stage's last mesh).  That
+    artifact's id is part of the chunk's action key: a killed run resumes at the first
+    unfinished chunk, and the chain is the same bytes as an uninterrupted run.  Carried
+    chunks of different nodes (subjects) still run in parallel.
     """
 
     n_frames: Callable[["Inputs", Any], int]
     run_chunk: Callable[["Inputs", Any, range], "Result"]
     finalize: Callable[["Inputs", Any, list["ArtifactView"]], "Result"] | None = None
     chunk_frames: int = 60
+    carry: bool = False
+
+
+#: The input slot through which a ``Chunked(carry=True)`` chunk sees its predecessor.
+PREVIOUS_CHUNK = "previous_chunk"
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 import pytest
 
 from capture_pipeline.engine import workspace as wsmod
@@ -140,3 +142,79 @@ def test_stage_config_override_type_errors(toy, tmp_path):
     toy_workspace(tmp_path, extra="[stages.toy_sum]\nsclae = 2.0\n")
     with pytest.raises(ConfigError, match="unknown key 'sclae'"):
         _run(d)
+
+
+# ---------------------------------------------------------------- carried chunks
+
+
+@pytest.fixture
+def carry(toy):
+    """The toy stages plus ``toy_walk`` (Chunked(carry=True), tests/toy_carry.py)."""
+    import importlib
+
+    import tests.toy_carry as tc
+
+    importlib.reload(tc)
+    return tc
+
+
+def _walk(r, aid) -> np.ndarray:
+    v = r.store.view(aid)
+    return np.concatenate([np.asarray(v.array(m)) for m in sorted(m for m in v.members() if m.startswith("walk/"))])
+
+
+def _carry_ws(tmp_path, chunk=25, subjects=1):
+    d = toy_workspace(tmp_path, extra=f"[stages.toy_walk]\nn_frames = 100\nchunk_frames = {chunk}\n")
+    if subjects > 1:
+        text = (d / "workspace.toml").read_text()
+        for k in range(2, subjects + 1):
+            text += f'\n[subjects.s{k}]\ncapture = "cap{k}"\nrig = "r1"\n'
+            (d / f"cap{k}").mkdir()
+            (d / f"cap{k}" / "a.txt").write_text(f"subject {k}")
+        (d / "workspace.toml").write_text(text)
+    return d
+
+
+def test_carried_chunks_run_in_order_from_their_predecessor(carry, tmp_path):
+    """Each chunk starts where the previous one stopped: the walk chunked by 25 equals
+    the walk made in one piece (chunk 100), and each chunk's provenance names its
+    predecessor's artifact (the first chunk's: none)."""
+    r, ids = _run(_carry_ws(tmp_path / "a"))
+    seed = int(r.store.get_ref("subject/s1/toy_source")[:8], 16)
+    np.testing.assert_array_equal(_walk(r, ids["subject/s1/toy_walk"]), carry.walk(seed, range(100), 0.0))
+    chunks = r.store.get_manifest(ids["subject/s1/toy_walk"])["provenance"]["chunks"]
+    prevs = [r.store.get_manifest(c)["provenance"]["inputs"]["previous_chunk"] for c in chunks]
+    assert prevs == [None] + chunks[:-1]
+    r1, ids1 = _run(_carry_ws(tmp_path / "b", chunk=100))
+    np.testing.assert_array_equal(_walk(r1, ids1["subject/s1/toy_walk"]), _walk(r, ids["subject/s1/toy_walk"]))
+
+
+def test_a_killed_carried_run_resumes_at_the_failed_chunk(carry, tmp_path, monkeypatch):
+    """A crash in the third chunk: the rerun takes the first two from the cache, computes
+    the rest, and the artifact is the same id as an uninterrupted run's."""
+    _, ref = _run(_carry_ws(tmp_path / "ref"))
+    d = _carry_ws(tmp_path / "crash")
+    monkeypatch.setenv("TOY_WALK_FAIL_AT", "60")
+    with pytest.raises(Exception, match="told to fail at frame 60"):
+        _run(d)
+    monkeypatch.delenv("TOY_WALK_FAIL_AT")
+    r, ids = _run(d)
+    done = [e for e in r.events.events if e["event"] == "chunk_done" and e["node"].endswith("toy_walk")]
+    assert [e["chunk"] for e in done if e.get("cached")] == [[0, 25], [25, 50]]
+    assert [e["chunk"] for e in done if not e.get("cached")] == [[50, 75], [75, 100]]
+    assert ids["subject/s1/toy_walk"] == ref["subject/s1/toy_walk"]
+
+
+def test_carried_chains_of_two_subjects_run_side_by_side(carry, tmp_path):
+    """Two subjects on two process workers: the same ids as the serial run, and the two
+    chains interleave (subject 2's first chunk finishes before subject 1's last)."""
+    _, ref = _run(_carry_ws(tmp_path / "ref", subjects=2))
+    ex = make_executor("process", 2)
+    try:
+        r, ids = _run(_carry_ws(tmp_path / "proc", subjects=2), executor=ex)
+    finally:
+        ex.close()
+    assert ids == ref
+    order = [(e["node"], e["chunk"][0]) for e in r.events.events if e["event"] == "chunk_done"
+             and e["node"].endswith("toy_walk")]
+    assert order.index(("subject/s2/toy_walk", 0)) < order.index(("subject/s1/toy_walk", 75))
