@@ -116,3 +116,12 @@ TRACK_BLINK_DETECT_FROM_WEIGHT = 0.75
 #: Largest closure weight allowed on an open frame (true weight 0): below
 #: TRACK_BLINK_CLOSED_WEIGHT, so no false closure, with room for the landmarks' noise.
 TRACK_BLINK_OPEN_MAX_WEIGHT = 0.3
+
+# ---------------------------------------------------------------- track: the stage
+#: A frame whose final photometric residual (per unit visibility weight) exceeds this
+#: multiple of the median of the take's frames so far has diverged (the run stops, naming
+#: the frame).  Converged frames of the tests' captures stay within 1.6x of the median
+#: (blinks and wide-open mouths the highest); a fit that lost the face is beyond 5x.
+TRACK_DIVERGENCE_RATIO = 4.0
+#: Frames tracked before the divergence test applies (the median needs a few).
+TRACK_DIVERGENCE_MIN_FRAMES = 5

@@ -339,13 +339,34 @@ def texture(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (C
     if resolution is not None:
         t["resolution"] = resolution
     if frames is not None:
-        try:
-            a, b = (int(x) for x in frames.split(":"))
-        except ValueError:
-            raise ConfigError(f"--frames {frames}: expected A:B with integers") from None
-        t["frames"] = [a, b]
+        t["frames"] = _frames(frames)
     raws = {"capture": capture_dir, "rig_dir": rig, "meshes": meshes, "gt_textures": gt_textures}
     _standalone("texture", raws, out, store, ov)
+
+
+def _frames(frames: Optional[str]) -> Optional[list]:
+    if frames is None:
+        return None
+    try:
+        a, b = (int(x) for x in frames.split(":"))
+    except ValueError:
+        raise ConfigError(f"--frames {frames}: expected A:B with integers") from None
+    return [a, b]
+
+
+@app.command()
+def track(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (COLMAP text model or rig.json)"),
+          out: Path = typer.Option(..., help="output folder (the mesh sequence, poses, blink weights, report)"),
+          frames: Optional[str] = typer.Option(None, help="frame range A:B (B exclusive)"),
+          template: Optional[Path] = typer.Option(None, help="template package folder (default: the bundled "
+                                                               "ICT head; docs/template-format.md)"),
+          store: Optional[str] = StoreOpt, set_: Optional[List[str]] = SetOpt):
+    """Track the capture: one mesh per frame in the template's topology."""
+    ov = _parse_set(set_, "track")
+    fr = _frames(frames)
+    if fr is not None:
+        ov.setdefault("track", {})["frames"] = fr
+    _standalone("track", {"capture": capture_dir, "rig_dir": rig, "template": template}, out, store, ov)
 
 
 def main() -> None:

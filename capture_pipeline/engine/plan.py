@@ -125,6 +125,9 @@ class Planner:
         owners += [self.ws.subjects[s] for s in sel]
         roots = [Node(n, o.level, o.id) for o in owners for n in self.stages
                  if self.available(n, o)]
+        named = {until, only} - {None}
+        roots = [r for r in roots if r.stage in named or not any(
+            self.available(y, self.owner(r.level, r.owner)) for y in self.stages[r.stage].yields_to)]
         if only:
             roots = [r for r in roots if r.stage == only]
             if not roots:

@@ -29,6 +29,7 @@ BUILTIN: tuple[str, ...] = (
     "calib.stage",
     "stages.import_rig",
     "stages.import_meshes",
+    "stages.track",
     "stages.texture",
 )
 

@@ -114,6 +114,11 @@ class Stage:
     chunked: Chunked | None = None
     doc: str = ""
     module: str = ""
+    #: Stages that stand in for this one: where any of them can run for an owner, this
+    #: one runs there only when named (``--until`` / ``--only``) or consumed through a
+    #: slot that chose it (e.g. ``track`` yields to ``import_meshes``: a subject that
+    #: brings its own meshes is not tracked).
+    yields_to: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if (self.run is None) == (self.chunked is None):

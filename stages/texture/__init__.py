@@ -111,7 +111,7 @@ class Config:
 register(Stage(
     name="texture", level="subject",
     inputs=(Input("ingest"), Input("rig", sources=("calibrate", "import_rig")),
-            Input("meshes", sources=("track", "import_meshes")),
+            Input("meshes", sources=("import_meshes", "track")),
             Raw("gt_textures", optional=True)),
     config=Config, version=VERSION,
     chunked=Chunked(n_frames=n_frames, run_chunk=run_chunk, finalize=finalize,

@@ -53,16 +53,31 @@ def frame_range(inputs, cfg: Config) -> tuple[int, int]:
     from capture_pipeline.schemas.capture import FrameReader
 
     n_mesh = int(inputs["meshes"].attrs["n_frames"])
+    first = int(inputs["meshes"].attrs.get("first_frame", 0))
     n_cap = FrameReader(inputs["ingest"]).n_frames
-    if n_mesh > n_cap:
-        raise InputError(f"meshes: {n_mesh} frames but the capture has only {n_cap}")
+    if first + n_mesh > n_cap:
+        raise InputError(f"meshes: frames {first}..{first + n_mesh - 1} but the capture has only {n_cap}")
     if not cfg.frames:
-        return 0, n_mesh
+        return first, first + n_mesh
     a, b = (int(v) for v in cfg.frames)
-    if b > n_mesh:
-        raise ConfigError(f"texture.frames: [{a}, {b}) reaches past the last frame: the "
-                          f"mesh sequence has frames 0..{n_mesh - 1} (B is exclusive, at most {n_mesh})")
+    if a < first or b > first + n_mesh:
+        raise ConfigError(f"texture.frames: [{a}, {b}) is outside the mesh sequence's frames "
+                          f"{first}..{first + n_mesh - 1} (B is exclusive, at most {first + n_mesh})")
     return a, b
+
+
+class CaptureFrames:
+    """A mesh sequence addressed by capture frame: its frame 0 is capture frame
+    ``first_frame`` (attrs; a track run on ``--frames A:B`` starts at A)."""
+
+    def __init__(self, view):
+        self._ms = MeshSequence(view)
+        self.first = int(view.attrs.get("first_frame", 0))
+        self.faces, self.uvs, self.face_uvs = self._ms.faces, self._ms.uvs, self._ms.face_uvs
+        self.n_vertices, self.n_frames = self._ms.n_vertices, self._ms.n_frames
+
+    def vertices(self, frame: int) -> np.ndarray:
+        return self._ms.vertices(frame - self.first)
 
 
 def n_frames(inputs, cfg: Config) -> int:
@@ -81,7 +96,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     frames = range(a + chunk.start, a + chunk.stop)
     reader = FrameReader(inputs["ingest"])
     cams = cameras(inputs, cfg, reader)
-    ms = MeshSequence(inputs["meshes"])
+    ms = CaptureFrames(inputs["meshes"])
     res = Result(schema="texture")
     S = min(cfg.stats_size, cfg.resolution)
     stats, doms = [], []
@@ -166,7 +181,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
 def finalize(inputs, cfg: Config, chunks: list) -> Result:
     """The texture artifact's own members: the shared texel map's reference and the QA
     report, from the chunks' members."""
-    ms = MeshSequence(inputs["meshes"])
+    ms = CaptureFrames(inputs["meshes"])
     res = Result(schema="texture")
     first, last = frame_range(inputs, cfg)
     qa = min(max(cfg.qa_frame, first), last - 1)

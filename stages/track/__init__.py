@@ -1,9 +1,107 @@
-"""The ``track`` stage (issue 12) is being built here: Topo4D-style fixed-topology 4D
-tracking of an ingested capture on a calibrated rig, one mesh per frame in the
-template's topology.  Its ``Config``, ``VERSION`` and ``Stage`` declaration come later.
+"""track: an ingested capture on a calibrated rig -> one mesh per frame in the template's
+fixed topology (issue 12; Topo4D-style: R. Li et al., "Topo4D: Topology-Preserving
+Gaussian Splatting for High-Fidelity 4D Head Capture", ECCV 2024, here on a mesh and the CPU).
 
-So far: :mod:`stages.track.blink`, the blink initialisation's eye-closure measure (per
-eye and frame, from Mediapipe FaceMesh's eye aspect ratio in the frontal views, with a
-photometric fallback on the eyelid region), which drives the template's
-``eyeBlink_L`` / ``eyeBlink_R`` blendshapes before each frame's optimisation.
+Inputs: ``ingest`` (frames through :class:`capture_pipeline.schemas.capture.FrameReader`),
+``rig`` (``rig.json``), the template package (raw ``template`` folder, docs/template-format.md;
+the bundled ICT head when unset).  Per frame (``run.py``):
+
+1. frame A (the first tracked frame): :func:`stages.track.register.register_frame`
+   (FaceMesh landmarks triangulated, rigid + identity + expression fit), then a
+   multi-view consensus refinement of the free vertices (:func:`stages.track.run.refine_reference`),
+   and the subject's reference appearance (:func:`stages.track.photometric.reference_appearance`)
+   that every later frame is matched against (the drift control); the take's eye closure
+   (:mod:`stages.track.blink`, FaceMesh eye aspect ratio in the frontal views, calibrated per
+   subject) measured once;
+2. every later frame from the previous one: **blink initialisation** (the template's
+   ``eyeBlink_L/R`` deltas, posed with the previous frame's head rotation, moved by the
+   change of the closure weight), DIS optical flow elsewhere (:mod:`stages.track.flow`),
+   then the free-vertex photometric refinement (:func:`stages.track.photometric.refine`);
+   a frame whose residual jumps (``divergence_ratio``) stops the run (:class:`TrackDivergence`).
+
+Chunks carry their state (``Chunked(carry=True)``): chunk k starts from chunk k-1's last
+mesh, so a killed run resumes at the last finished chunk with the same bytes.
+
+Output (schema ``mesh_sequence``, what ``import_meshes`` writes, so texture consumes
+either): ``faces.npy``, ``uvs.npy`` (packed into [0, 1]^2), ``face_uvs.npy``,
+``vertices/<start:06d>.npy`` (n, V, 3) float32 mm; and per chunk ``pose/<start>.npy``
+(n, 3, 4) float64 template-to-world ``[R | t]`` (mm) from a rigid fit of the stable
+regions, ``blink/<start>.npy`` (n, 2) the closure weights (left, right) the eyelids were
+set to, ``residual/<start>.npy`` (n, 2) photometric residual per unit visibility weight
+before and after the refinement, ``views/<start>.npy`` (n, C) float32 the share of the
+tracked vertices each camera (attrs ``cameras``) saw; ``state/<start>.npz`` what the next
+chunk starts from.  attrs: the mesh sequence's plus ``first_frame`` (capture frame of mesh
+frame 0), ``cameras``, ``template``.  The tracker reads nothing of ``gt/``.
 """
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from capture_pipeline.engine.registry import register
+from capture_pipeline.engine.stage import Chunked, Input, Raw, Stage, field_doc
+from capture_pipeline.errors import StageError
+from capture_pipeline.thresholds import CHUNK_FRAMES, TRACK_DIVERGENCE_MIN_FRAMES, TRACK_DIVERGENCE_RATIO
+
+#: Part of every action key.
+VERSION = "1"
+
+
+class TrackDivergence(StageError):
+    """A frame's fit diverged (its photometric residual jumped): the run stops there."""
+
+
+@dataclass(frozen=True)
+class Config:
+    """Track stage options."""
+
+    frames: tuple = field_doc((), "capture frame range [A, B) to track (B exclusive); empty: "
+                                  "the whole take. Mesh frame k is capture frame A + k (attrs first_frame)")
+    chunk_frames: int = field_doc(CHUNK_FRAMES, "frames per chunk (a chunk resumes from its "
+                                                "predecessor's last mesh)")
+    max_width: int = field_doc(1024, "views wider than this are reduced by an integer factor "
+                                     "(area average) before tracking: the issue sized the "
+                                     "optimisation at 1024x750 (1/4 of the 4096x3000 sensor)")
+    blink_init: bool = field_doc(True, "drive the eyelids by the measured eye closure before "
+                                       "each frame's optimisation (False: the ablation)")
+    flow_init: bool = field_doc(True, "start each frame from the previous mesh moved by DIS "
+                                      "optical flow (31 ms a view; 0.065 mm median on speech)")
+    levels: tuple = field_doc(((1, 24), (0, 4)), "(pyramid level, Gauss-Newton iterations) of "
+                                                 "the per-frame refinement, coarse to fine")
+    temporal_weight: float = field_doc(0.8, "share of the previous frame's appearance in each "
+                                            "target colour (the rest: frame A's, the anchor)")
+    rigidity: float = field_doc(0.1, "cotangent-Laplacian rigidity against the previous frame")
+    isometry: float = field_doc(0.02, "relative edge-length term against the previous frame")
+    reference_rounds: int = field_doc(2, "multi-view consensus rounds refining frame A's "
+                                         "registered mesh (0: the registration as is)")
+    reference_levels: tuple = field_doc(((3, 12), (2, 12), (1, 12)),
+                                        "(level, iterations) of each consensus round")
+    divergence_ratio: float = field_doc(TRACK_DIVERGENCE_RATIO,
+                                        "a frame whose final residual exceeds this multiple "
+                                        "of the take's median so far has diverged")
+    divergence_min_frames: int = field_doc(TRACK_DIVERGENCE_MIN_FRAMES,
+                                           "frames tracked before the divergence test applies")
+    qa_frame: int = field_doc(-1, "frame whose wireframes the QA draws (-1: the middle)")
+
+    def __post_init__(self) -> None:
+        if self.frames and (len(self.frames) != 2 or not all(isinstance(v, int) for v in self.frames)
+                            or not 0 <= self.frames[0] < self.frames[1]):
+            raise ValueError(f"frames must be empty or [A, B] with integers 0 <= A < B, got {list(self.frames)}")
+        if self.chunk_frames < 2 or self.max_width < 64:
+            raise ValueError("chunk_frames must be >= 2 and max_width >= 64")
+        if not self.levels or any(len(lv) != 2 or lv[0] < 0 or lv[1] < 0 for lv in self.levels):
+            raise ValueError(f"levels must be (level >= 0, iterations >= 0) pairs, got {list(self.levels)}")
+        if self.divergence_ratio <= 1:
+            raise ValueError("divergence_ratio must be > 1")
+
+
+from stages.track.run import finalize, n_frames, run_chunk  # noqa: E402  (run imports Config's module)
+
+register(Stage(
+    name="track", level="subject",
+    inputs=(Input("ingest"), Input("rig", sources=("calibrate", "import_rig")), Raw("template", optional=True)),
+    config=Config, version=VERSION,
+    chunked=Chunked(n_frames=n_frames, run_chunk=run_chunk, finalize=finalize, chunk_frames=CHUNK_FRAMES,
+                    carry=True),
+    yields_to=("import_meshes",),
+    doc="4D tracking: one mesh per frame in the template's topology (mesh_sequence)", module=__name__))

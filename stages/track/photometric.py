@@ -714,7 +714,8 @@ class RefineResult:
     """``vertices (V, 3)`` mm (untracked ones copied from the start), the last level's
     ``gains (C, 3)``, the data energy per unit visibility weight at the start (first
     level) and the end (last level), the Gauss-Newton iterations run (rigid steps not
-    counted) and the total energy before each."""
+    counted) and the total energy before each; ``view_fraction (C,)`` the share of the
+    tracked vertices each camera saw at the last level (the views the frame chose)."""
 
     vertices: np.ndarray
     gains: np.ndarray
@@ -722,6 +723,7 @@ class RefineResult:
     residual_end: float
     iterations: int
     history: tuple[float, ...]
+    view_fraction: np.ndarray | None = None
 
 
 def refine(start: np.ndarray, reference: Reference, images: Sequence[np.ndarray], cameras: Sequence,
@@ -806,5 +808,6 @@ def refine(start: np.ndarray, reference: Reference, images: Sequence[np.ndarray]
                 callback(level, it, E, X)
         res1 = obj.data(X) / wsum
         last_gains = obj.gains.copy()
+        seen = samples.seen / max(T, 1)
     full[tracked] = X
-    return RefineResult(full, last_gains, res0, res1, it, tuple(history))
+    return RefineResult(full, last_gains, res0, res1, it, tuple(history), seen)

@@ -1,0 +1,376 @@
+"""The track stage's orchestration: frame range, cameras, the template, frame A's
+registration and reference, the carried state, the per-frame loop, finalize.
+
+Images enter as the capture's frames decoded to linear RGB (float32, ``(H, W, 3)``),
+reduced to at most ``max_width`` by an integer factor; cameras as
+:class:`capture_pipeline.schemas.rig.RigCamera` with ``K`` scaled to the images; vertices
+``(V, 3)`` float64 world mm.  No random choices are made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from capture_pipeline.engine import progress
+from capture_pipeline.engine.stage import PREVIOUS_CHUNK, Result
+from capture_pipeline.errors import ConfigError, InputError
+from capture_pipeline.geometry.uv import pack_udim, udim_tiles
+from capture_pipeline.schemas import mesh_sequence
+from capture_pipeline.schemas.rig import RigCamera, parse_rig
+from capture_pipeline.schemas.template import Template
+from stages.track import blink
+from stages.track import photometric as ph
+
+if TYPE_CHECKING:
+    from stages.track import Config
+
+#: Regions whose vertices the head pose is fitted to (what expressions and speech barely move).
+STABLE_REGIONS = ("forehead", "nose_bridge", "temple_L", "temple_R", "scalp")
+#: Blink deltas below this (mm) leave a vertex to the optical flow.
+BLINK_DELTA_MM = 0.05
+
+
+# ---------------------------------------------------------------- inputs
+
+
+def frame_range(inputs, cfg: Config) -> tuple[int, int]:
+    from capture_pipeline.schemas.capture import FrameReader
+
+    n = FrameReader(inputs["ingest"]).n_frames
+    if not cfg.frames:
+        return 0, n
+    a, b = (int(v) for v in cfg.frames)
+    if b > n:
+        raise ConfigError(f"track.frames: [{a}, {b}) reaches past the capture's last frame {n - 1} "
+                          f"(B is exclusive, at most {n})")
+    return a, b
+
+
+def n_frames(inputs, cfg: Config) -> int:
+    a, b = frame_range(inputs, cfg)
+    if b - a < 2:
+        raise ConfigError(f"track.frames: [{a}, {b}) holds {b - a} frame; tracking needs at least 2")
+    return b - a
+
+
+def load_template(inputs) -> Template:
+    """The raw ``template`` folder read and validated (the bundled ICT head when unset), and
+    checked for what tracking needs: blink deltas, landmarks, identity deltas."""
+    from capture_pipeline.exchange.template import default_template, read_template
+
+    raw = inputs.get("template")
+    if raw is None:
+        tpl = default_template()
+    else:
+        with tempfile.TemporaryDirectory(prefix="track-template-") as tmp:
+            for rel in raw.files():
+                p = Path(tmp) / rel
+                p.parent.mkdir(parents=True, exist_ok=True)
+                p.write_bytes(raw.read_bytes(rel))
+            try:
+                tpl = read_template(tmp)
+            except InputError as e:
+                raise InputError(str(e).replace(tmp, raw.location)) from None
+    where = f"template {raw.location if raw is not None else tpl.name}"
+    for name in blink_names():
+        d = tpl.blink.get(name)
+        if d is None or not np.any(d):
+            raise InputError(f"{where}: member 'blink': delta '{name}' missing or all zero; the blink "
+                             "initialisation needs eyeBlink_L and eyeBlink_R (V, 3) deltas")
+    if tpl.identity_deltas is None:
+        raise InputError(f"{where}: member 'identity' missing, expected identity deltas (K, V, 3) for the "
+                         "frame-A registration")
+    return tpl
+
+
+def blink_names() -> tuple[str, str]:
+    from capture_pipeline.schemas.template import BLINK_NAMES
+
+    return BLINK_NAMES
+
+
+def cameras(inputs, cfg: Config, reader) -> tuple[list[RigCamera], int]:
+    """The rig's cameras that are in the capture, with ``K`` scaled to the working images,
+    and the integer reduction factor of the capture's frames."""
+    from capture_pipeline.geometry.camera import scale_intrinsics
+
+    rig = parse_rig(inputs["rig"].json("rig.json"))
+    missing = [c for c in reader.cameras if c not in rig]
+    ids = [c for c in reader.cameras if c in rig]
+    if len(ids) < 3:
+        raise InputError(f"rig: has {len(ids)} of the capture's cameras ({', '.join(ids) or 'none'}); "
+                         f"tracking needs at least 3; the rig lacks {', '.join(missing)}")
+    W, H = reader.resolution
+    factor = max(1, math.ceil(W / cfg.max_width))
+    out = []
+    for c in ids:
+        cam = rig[c]
+        s = W / cam.size[0]
+        if abs(H / cam.size[1] - s) > 1e-3:
+            raise InputError(f"camera {c}: capture resolution {W}x{H} is not a scaled copy of the rig's "
+                             f"{cam.size[0]}x{cam.size[1]}")
+        w, h = W // factor, H // factor
+        out.append(RigCamera(c, scale_intrinsics(cam.K, w / cam.size[0]), cam.dist, cam.R, cam.t, (w, h),
+                             cam.colour))
+    return out, factor
+
+
+class Frames:
+    """Linear working images of a capture, per frame (all cameras), the last few kept."""
+
+    def __init__(self, reader, cams: list[RigCamera], factor: int):
+        self.reader, self.cams, self.factor = reader, cams, factor
+        self._cache: dict[int, list[np.ndarray]] = {}
+        self.seconds = 0.0
+
+    def raw8(self, cid: str, f: int) -> np.ndarray:
+        """The view as decoded (uint8 sRGB for PNG captures), reduced."""
+        img = self.reader.read_raw(cid, f)
+        return _reduce(img, self.factor)
+
+    def __call__(self, f: int) -> list[np.ndarray]:
+        if f not in self._cache:
+            t0 = time.perf_counter()
+            for c in self.cams:
+                if not self.reader.available(c.id, f):
+                    raise InputError(f"camera {c.id} frame {f}: dropped by the recorder; tracking needs every "
+                                     "view of a frame (drop the camera from the rig or the frame from the range)")
+            self._cache[f] = [_reduce(self.reader.read(c.id, f), self.factor) for c in self.cams]
+            for k in [k for k in self._cache if k < f - 1]:
+                del self._cache[k]
+            self.seconds += time.perf_counter() - t0
+        return self._cache[f]
+
+
+def _reduce(img: np.ndarray, factor: int) -> np.ndarray:
+    if factor == 1:
+        return img
+    import cv2
+
+    h, w = img.shape[0] // factor, img.shape[1] // factor
+    return cv2.resize(img[:h * factor, :w * factor], (w, h), interpolation=cv2.INTER_AREA)
+
+
+def photometric_config(cfg: Config, levels=None) -> ph.PhotometricConfig:
+    return dataclasses.replace(ph.PhotometricConfig(), levels=tuple(tuple(int(x) for x in lv)
+                                                                     for lv in (levels or cfg.levels)),
+                               temporal_weight=cfg.temporal_weight, rigidity=cfg.rigidity,
+                               isometry=cfg.isometry)
+
+
+# ---------------------------------------------------------------- frame A
+
+
+def refine_reference(start: np.ndarray, images: list[np.ndarray], cams: list[RigCamera], tpl: Template,
+                     weights, frame: int, cfg: Config) -> tuple[np.ndarray, list[float]]:
+    """Frame A's free vertices moved towards multi-view consensus: each round takes every
+    vertex's colour mean over the views that see it (mapped into each camera's colours,
+    :class:`stages.track.photometric.Reference` with no own-view colours) as the target and
+    refines towards it, the registration holding the motion (its shape is the prior)."""
+    pc = photometric_config(cfg, cfg.reference_levels)
+    pc = dataclasses.replace(pc, temporal_weight=0.0)
+    V = np.asarray(start, np.float64)
+    residuals = []
+    for _ in range(cfg.reference_rounds):
+        ref = ph.reference_appearance(images, cams, V, tpl.faces, tpl.tracked_mask, frame, pc)
+        ref = dataclasses.replace(ref, seen=np.zeros_like(ref.seen))
+        res = ph.refine(V, ref, images, cams, tpl.faces, tpl.tracked_mask, weights, frame, config=pc,
+                        previous=start)
+        V = res.vertices
+        residuals.append(res.residual_end)
+    return V, residuals
+
+
+def measure_closure(frames: Frames, cams: list[RigCamera], R: np.ndarray, t: np.ndarray, a: int, b: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Eye closure weight ``(F, 2)`` of capture frames ``[a, b)`` (stages.track.blink: the
+    frontal views' FaceMesh eye aspect ratio, normalised per camera, fused, calibrated on
+    the take's blinks), NaN frames filled from their neighbours; and the fused ratio."""
+
+    class _Seq:
+        def __init__(self, cid):
+            self.cid = cid
+
+        def __len__(self):
+            return b - a
+
+        def __getitem__(self, k):
+            return frames.raw8(self.cid, a + k)
+
+    F = b - a
+    cmap = {c.id: c for c in cams}
+    vc = blink.closure_from_views({c.id: _Seq(c.id) for c in cams}, cmap, np.broadcast_to(R, (F, 3, 3)),
+                                  np.broadcast_to(t, (F, 3)))
+    wm = blink.calibrate_weight_map(vc.fused)
+    w = blink.closure_weight(vc.fused, wm)
+    for e in range(2):
+        ok = np.isfinite(w[:, e])
+        w[:, e] = np.interp(np.arange(F), np.flatnonzero(ok), w[ok, e]) if ok.any() else 0.0
+    return w, vc.fused
+
+
+# ---------------------------------------------------------------- state
+
+
+@dataclass
+class State:
+    """What a chunk leaves the next: the last frame's mesh and closure, frame A's mesh (the
+    reference appearance is sampled from it), the take's closure weights, the residuals so
+    far (the divergence test's median), the registration's head pose and rest shape."""
+
+    last: np.ndarray          # (V, 3) float64
+    last_frame: int
+    reference: np.ndarray     # (V, 3) float64, frame A's mesh
+    closure: np.ndarray       # (F, 2) closure weight of frames A..B-1
+    residuals: np.ndarray     # (n,) final residual of every frame so far
+    rest: np.ndarray          # (V, 3) frame A's mesh in the head frame (pose fits)
+
+    def npz(self) -> bytes:
+        buf = io.BytesIO()
+        np.savez(buf, **{k: np.asarray(v) for k, v in dataclasses.asdict(self).items()})
+        return buf.getvalue()
+
+    @staticmethod
+    def load(view) -> State:
+        (name,) = [m for m in view.members() if m.startswith("state/")]
+        with np.load(io.BytesIO(view.bytes(name))) as d:
+            return State(d["last"], int(d["last_frame"]), d["reference"], d["closure"], d["residuals"], d["rest"])
+
+
+def head_pose(rest: np.ndarray, V: np.ndarray, stable: np.ndarray) -> np.ndarray:
+    """``[R | t] (3, 4)``: the rigid motion taking the head-frame ``rest`` to ``V`` over
+    the ``stable`` vertices (Kabsch / Umeyama without scale)."""
+    from stages.track.register import umeyama
+
+    _, R, t = umeyama(rest[stable], V[stable], with_scale=False)
+    return np.concatenate([R, t[:, None]], axis=1)
+
+
+# ---------------------------------------------------------------- chunks
+
+
+def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
+    from capture_pipeline.schemas.capture import FrameReader
+    from stages.track import TrackDivergence
+    from stages.track.flow import flow_displacements
+    from stages.track.register import register_frame
+
+    a, b = frame_range(inputs, cfg)
+    frames = range(a + chunk.start, a + chunk.stop)
+    reader = FrameReader(inputs["ingest"])
+    cams, factor = cameras(inputs, cfg, reader)
+    tpl = load_template(inputs)
+    tracked = np.asarray(tpl.tracked_mask, bool)
+    weights = ph.region_weights(tpl.regions, tpl.region_names, tracked)
+    stable = tracked & np.isin(tpl.regions, [tpl.region_names.index(n) for n in STABLE_REGIONS
+                                             if n in tpl.region_names])
+    deltas = [np.asarray(tpl.blink[n], np.float64) for n in blink_names()]
+    blink_zone = (np.linalg.norm(deltas[0], axis=1) + np.linalg.norm(deltas[1], axis=1)) > BLINK_DELTA_MM
+    imgs = Frames(reader, cams, factor)
+    pc = photometric_config(cfg)
+    t_phase = {"register": 0.0, "flow": 0.0, "optimise": 0.0, "io": 0.0}
+    out_v, out_pose, out_blink, out_res, out_views = [], [], [], [], []
+
+    prev_view = inputs.get(PREVIOUS_CHUNK)
+    if prev_view is None:
+        t0 = time.perf_counter()
+        f = frames.start
+        lin = imgs(f)
+        reg = register_frame({c.id: imgs.raw8(c.id, f) for c in cams}, {c.id: c for c in cams}, tpl, frame=f)
+        V0 = reg.vertices.astype(np.float64)
+        V0, _ = refine_reference(V0, lin, cams, tpl, weights, f, cfg)
+        closure, _ = measure_closure(imgs, cams, reg.R, reg.t, a, b)
+        rest = (V0 - reg.t) @ reg.R
+        ref_samples = ph.visibility_samples(V0, tpl.faces, tracked, cams, pc)
+        st = State(V0, f, V0, closure, np.zeros(0), rest)
+        t_phase["register"] = time.perf_counter() - t0
+        out_v.append(V0)
+        out_pose.append(head_pose(rest, V0, stable))
+        out_blink.append(closure[0])
+        out_res.append([np.nan, np.nan])
+        out_views.append(ref_samples.seen / max(1, int(tracked.sum())))
+        todo = frames[1:]
+    else:
+        st = State.load(prev_view)
+        if st.last_frame != frames.start - 1:
+            raise InputError(f"track: chunk from frame {frames.start} got the state of frame {st.last_frame}")
+        todo = frames
+    reference = ph.reference_appearance(imgs(a), cams, st.reference, tpl.faces, tracked, a, pc)
+    prev = st.last
+    residuals = list(st.residuals)
+    for f in progress.track(todo, f"track frames {frames.start}-{frames.stop - 1}", every_s=30.0):
+        prev_imgs, cur = imgs(f - 1), imgs(f)
+        t0 = time.perf_counter()
+        start = prev.copy()
+        if cfg.flow_init:
+            d = flow_displacements(prev, tpl.faces, tracked, cams, prev_imgs, cur, config=pc)
+            start[tracked] += d
+        if cfg.blink_init:
+            R = head_pose(st.rest, prev, stable)[:, :3]
+            dw = st.closure[f - a] - st.closure[f - 1 - a]
+            move = (dw[0] * deltas[0] + dw[1] * deltas[1]) @ R.T
+            start[blink_zone] = prev[blink_zone] + move[blink_zone]
+        t1 = time.perf_counter()
+        res = ph.refine(start, reference, cur, cams, tpl.faces, tracked, weights, f, config=pc, previous=prev,
+                        previous_images=prev_imgs)
+        t2 = time.perf_counter()
+        t_phase["flow"] += t1 - t0
+        t_phase["optimise"] += t2 - t1
+        if len(residuals) >= max(1, cfg.divergence_min_frames):
+            med = float(np.median(residuals))
+            if not np.isfinite(res.residual_end) or res.residual_end > cfg.divergence_ratio * med:
+                raise TrackDivergence(
+                    f"track: frame {f} diverged: photometric residual {res.residual_end:.3g} is "
+                    f"{res.residual_end / med:.1f}x the median {med:.3g} of frames {a}..{f - 1} (limit "
+                    f"{cfg.divergence_ratio:g}x; track.divergence_ratio); nothing of this chunk was stored")
+        residuals.append(res.residual_end)
+        prev = res.vertices
+        out_v.append(prev)
+        out_pose.append(head_pose(st.rest, prev, stable))
+        out_blink.append(st.closure[f - a] if cfg.blink_init else np.zeros(2))
+        out_res.append([res.residual_start, res.residual_end])
+        out_views.append(res.view_fraction)
+    t_phase["io"] = imgs.seconds
+    st = State(prev, frames.stop - 1, st.reference, st.closure, np.asarray(residuals), st.rest)
+
+    res = Result(schema=mesh_sequence.SCHEMA)
+    s = f"{frames.start - a:06d}"
+    mesh_sequence.write_vertices(res, frames.start - a, np.stack(out_v))
+    res.array(f"pose/{s}.npy", np.stack(out_pose), units="template-to-world [R | t], mm")
+    res.array(f"blink/{s}.npy", np.asarray(out_blink, np.float64), units="closure weight (left, right)")
+    res.array(f"residual/{s}.npy", np.asarray(out_res, np.float64), units="per unit visibility weight")
+    res.array(f"views/{s}.npy", np.asarray(out_views, np.float32), units="share of tracked vertices seen")
+    res.file(f"state/{s}.npz", st.npz(), "application/x-npz")
+    for k, v in t_phase.items():
+        res.timing(k, v)
+    return res
+
+
+# ---------------------------------------------------------------- finalize
+
+
+def finalize(inputs, cfg: Config, chunks: list) -> Result:
+    from capture_pipeline.schemas.capture import FrameReader
+    from stages.track.qa import report
+
+    a, b = frame_range(inputs, cfg)
+    reader = FrameReader(inputs["ingest"])
+    cams, _ = cameras(inputs, cfg, reader)
+    tpl = load_template(inputs)
+    res = Result(schema=mesh_sequence.SCHEMA)
+    u0, v0, nu, nv = udim_tiles(tpl.uvs)
+    uvs = pack_udim(tpl.uvs) if (nu, nv) != (1, 1) or (u0, v0) != (0, 0) else tpl.uvs.astype(np.float32)
+    mesh_sequence.write_topology(res, tpl.faces, uvs, tpl.face_uvs, n_frames=b - a, n_vertices=tpl.n_vertices,
+                                 chunk_frames=cfg.chunk_frames, udim_tiles=[nu, nv], first_frame=a,
+                                 cameras=[c.id for c in cams], template=tpl.name)
+    report(res, inputs, cfg, chunks, cams, tpl, a, b)
+    return res
