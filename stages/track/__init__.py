@@ -7,7 +7,8 @@ Inputs: ``ingest`` (frames through :class:`capture_pipeline.schemas.capture.Fram
 the bundled ICT head when unset).  Per frame (``run.py``):
 
 1. frame A (the first tracked frame): :func:`stages.track.register.register_frame`
-   (FaceMesh landmarks triangulated, rigid + identity + expression fit), then a
+   (FaceMesh landmarks triangulated, rigid + identity + expression fit), the same model
+   fitted to the views' silhouettes (:func:`stages.track.silhouette.fit_silhouettes`), then a
    multi-view consensus refinement of the free vertices (:func:`stages.track.run.refine_reference`),
    and the subject's reference appearance (:func:`stages.track.photometric.reference_appearance`)
    that every later frame is matched against (the drift control); the take's eye closure
@@ -72,8 +73,13 @@ class Config:
                                             "target colour (the rest: frame A's, the anchor)")
     rigidity: float = field_doc(0.1, "cotangent-Laplacian rigidity against the previous frame")
     isometry: float = field_doc(0.02, "relative edge-length term against the previous frame")
-    reference_rounds: int = field_doc(2, "multi-view consensus rounds refining frame A's "
-                                         "registered mesh (0: the registration as is)")
+    silhouette_iterations: int = field_doc(15, "Gauss-Newton iterations fitting frame A's pose, "
+                                               "identity and expressions to the views' silhouettes "
+                                               "after the landmark registration (0: none); measured "
+                                               "8.4 -> 3.3 mm mean on the seed-100 capture")
+    reference_rounds: int = field_doc(1, "multi-view consensus rounds refining frame A's "
+                                         "registered mesh (0: the registration as is; measured "
+                                         "3.7 -> 3.45 mm for the first round, ~10 s, 3.40 after three)")
     reference_levels: tuple = field_doc(((3, 12), (2, 12), (1, 12)),
                                         "(level, iterations) of each consensus round")
     divergence_ratio: float = field_doc(TRACK_DIVERGENCE_RATIO,

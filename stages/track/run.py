@@ -263,6 +263,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     from stages.track import TrackDivergence
     from stages.track.flow import flow_displacements
     from stages.track.register import register_frame
+    from stages.track.silhouette import SilhouetteConfig, fit_silhouettes
 
     a, b = frame_range(inputs, cfg)
     frames = range(a + chunk.start, a + chunk.stop)
@@ -286,10 +287,15 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         f = frames.start
         lin = imgs(f)
         reg = register_frame({c.id: imgs.raw8(c.id, f) for c in cams}, {c.id: c for c in cams}, tpl, frame=f)
+        Rh, th = reg.R, reg.t
         V0 = reg.vertices.astype(np.float64)
+        if cfg.silhouette_iterations:
+            sil = fit_silhouettes(tpl, cams, lin, reg.R, reg.t, reg.identity, reg.expressions,
+                                  SilhouetteConfig(iterations=cfg.silhouette_iterations))
+            Rh, th, V0 = sil.R, sil.t, sil.vertices
         V0, _ = refine_reference(V0, lin, cams, tpl, weights, f, cfg)
-        closure, _ = measure_closure(imgs, cams, reg.R, reg.t, a, b)
-        rest = (V0 - reg.t) @ reg.R
+        closure, _ = measure_closure(imgs, cams, Rh, th, a, b)
+        rest = (V0 - th) @ Rh
         ref_samples = ph.visibility_samples(V0, tpl.faces, tracked, cams, pc)
         st = State(V0, f, V0, closure, np.zeros(0), rest)
         t_phase["register"] = time.perf_counter() - t0
