@@ -49,7 +49,8 @@ def test_fit_from_the_landmark_registration_halves_the_error(cap):
     fit = sil.fit_silhouettes(t, cap.cameras, cap.images(0), reg.R, reg.t, reg.identity, reg.expressions)
 
     def mean_err(V):
-        return float(np.linalg.norm(np.asarray(V, np.float64)[cap.tracked] - cap.vertices[0, cap.tracked], axis=1).mean())
+        d = np.asarray(V, np.float64)[cap.tracked] - cap.vertices[0, cap.tracked]
+        return float(np.linalg.norm(d, axis=1).mean())
 
     before, after = mean_err(reg.vertices), mean_err(fit.vertices)
     assert after <= 0.5 * before and after <= 4.0, (before, after)

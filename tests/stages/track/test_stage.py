@@ -5,8 +5,9 @@ against the simulator's ground truth over the template's tracked vertices.
 
 What holds today: the *motion* (each frame's displacement from frame 0) and the head pose
 are tracked to a fraction of the true motion; the *absolute* shape inherits frame 0's
-registration error (landmark + silhouette fit, ~3 mm mean on this subject, mostly tangential), so issue 12's absolute bound
-(mean <= 0.3 mm) is a strict xfail until the frame-A registration reaches it.
+registration error (landmark + silhouette fit, ~3 mm mean on this subject, mostly
+tangential), so issue 12's absolute bound (mean <= 0.3 mm) is a strict xfail until the
+frame-A registration reaches it.
 """
 
 from __future__ import annotations
@@ -105,9 +106,9 @@ def test_motion_and_pose_follow_the_ground_truth(tracked):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 12's absolute bound: frame 0's registration (landmarks + silhouettes) leaves ~3 mm "
-                                       "mean (3.0 measured, mostly tangential) that the per-frame refinement keeps; strict, so the day "
-                                       "it passes the mark must go")
+@pytest.mark.xfail(strict=True, reason="issue 12's absolute bound: frame 0's registration (landmarks + "
+                                       "silhouettes) leaves ~3 mm mean (3.0 measured, mostly tangential) that the "
+                                       "per-frame refinement keeps; strict, so the day it passes the mark must go")
 def test_absolute_error_meets_the_issue_bound(tracked):
     V, G, tr = tracked["V"], tracked["G"], tracked["tr"]
     err = np.linalg.norm(V[:, tr] - G[:, tr], axis=2)
