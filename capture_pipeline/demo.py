@@ -1,5 +1,8 @@
 """`make demo`: build a small synthetic LightStage capture, run every registered stage on
-it through a workspace, write the reports and print where ``index.html`` is.
+it through a workspace, write the reports and print where ``index.html`` is.  The capture
+is entered twice: ``subj01`` with the simulator's true meshes (``import_meshes``),
+``subj01_tracked`` without (the ``track`` stage makes them); both textures are scored
+against the true textures and the two PSNRs printed.
 
 The synthetic capture is cached by its parameters (fixtures.cache), so a second
 ``make demo`` re-renders nothing and every stage is a cache hit.
@@ -65,9 +68,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[demo] synthetic capture {params} (cached by content)")
     data = cached_synth(progress=_progress_lines(), **params)
     (out).mkdir(parents=True, exist_ok=True)
+    # subj01 is textured from the simulator's true meshes (import_meshes), subj01_tracked
+    # from the same capture tracked (no meshes folder: the track stage); both texture pages
+    # score against the true textures, which the pipeline itself never reads
+    gt_tex = {"gt_textures": str(data / "gt" / "textures")} if (data / "gt" / "textures").is_dir() else {}
     wsmod.init(out, rigs={"rig01": {"session": str(data / "session")}},
                subjects={"subj01": {"capture": str(data / "capture"), "rig": "rig01",
-                                    "meshes": str(data / "gt" / "meshes")}},
+                                    "meshes": str(data / "gt" / "meshes"), **gt_tex},
+                         "subj01_tracked": {"capture": str(data / "capture"), "rig": "rig01", **gt_tex}},
                stages=stages, force=True)
     try:
         ws = wsmod.load(out)
@@ -91,6 +99,14 @@ def main(argv: list[str] | None = None) -> int:
     cached = sorted(e["node"] for e in evs if e["event"] == "cache_hit")
     print(f"[demo] {len(done)} stage(s) done: {len(computed)} computed"
           f"{' (' + ', '.join(computed) + ')' if computed else ''}, {len(cached)} cache hit(s)")
+    for subj in ("subj01", "subj01_tracked"):
+        aid = runner.store.get_ref(f"subject/{subj}/texture")
+        if aid:
+            m = runner.store.get_manifest(aid).get("qa", {}).get("metrics", {})
+            psnr = m.get("gt_psnr_db", {}).get("value")
+            src = "true meshes (import_meshes)" if subj == "subj01" else "tracked meshes (track)"
+            print(f"[demo] texture from {src}: "
+                  + (f"PSNR {psnr:.2f} dB against the true texture" if psnr is not None else "no ground truth"))
     print(f"[demo] synthetic capture QA: {data / 'qa' / 'index.html'}")
     print(f"[demo] report: {index}")
     return 0

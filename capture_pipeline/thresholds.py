@@ -120,8 +120,9 @@ TRACK_BLINK_OPEN_MAX_WEIGHT = 0.3
 # ---------------------------------------------------------------- track: the stage
 #: A frame whose final photometric residual (per unit visibility weight) exceeds this
 #: multiple of the median of the take's frames so far has diverged (the run stops, naming
-#: the frame).  Converged frames of the tests' captures stay within 1.6x of the median
-#: (blinks and wide-open mouths the highest); a fit that lost the face is beyond 5x.
-TRACK_DIVERGENCE_RATIO = 4.0
+#: the frame).  Measured on the seed-100 capture: a blink frame reaches 4.0x the median
+#: (the closed lids against the open-eyed reference), a frame whose views are noise (a fit
+#: that has lost the face) 411x; 20 sits between them with room on both sides.
+TRACK_DIVERGENCE_RATIO = 20.0
 #: Frames tracked before the divergence test applies (the median needs a few).
 TRACK_DIVERGENCE_MIN_FRAMES = 5

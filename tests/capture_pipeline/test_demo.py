@@ -1,6 +1,7 @@
 """`make demo` end to end on a small synthetic capture: every registered stage that the
-demo workspace can feed runs, the report's index and every page open cleanly in
-headless Chromium, and a second run is all cache hits."""
+demo workspace can feed runs (the capture once with imported true meshes, once tracked),
+the report's index and every page open cleanly in headless Chromium, and a second run is
+all cache hits."""
 
 from __future__ import annotations
 
@@ -33,8 +34,20 @@ def test_demo_runs_every_stage_and_reports(tmp_path):
     # capture and external meshes (import_rig needs a rig_dir, which the demo has not)
     events = [json.loads(line) for line in (ws / "logs" / "events.jsonl").read_text().splitlines()]
     ended = {e["node"] for e in events if e["event"] == "stage_end"}
-    assert ended == {"rig/rig01/calibrate", "subject/subj01/ingest",
-                     "subject/subj01/import_meshes", "subject/subj01/texture"}
+    hits = {e["node"] for e in events if e["event"] == "cache_hit"}
+    assert ended - {"subject/subj01_tracked/ingest"} == {
+        "rig/rig01/calibrate", "subject/subj01/ingest", "subject/subj01/import_meshes", "subject/subj01/texture",
+        "subject/subj01_tracked/track", "subject/subj01_tracked/texture"}
+    assert "subject/subj01_tracked/ingest" in ended | hits   # the same capture: one ingest artifact
+    # the second subject is tracked, not imported, and its texture is scored like the first's:
+    # measured 45.8 dB from the true meshes, 36.5 dB from the tracked ones (512 texels, 1/8 scale)
+    psnr = {}
+    for subj in ("subj01", "subj01_tracked"):
+        shown = subprocess.run([sys.executable, "-m", "capture_pipeline.cli", "show", f"subject/{subj}/texture",
+                                "-w", str(ws)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        psnr[subj] = json.loads(shown.stdout)["qa"]["metrics"]["gt_psnr_db"]["value"]
+    assert psnr["subj01"] >= 40 and psnr["subj01_tracked"] >= 35, psnr
+    assert f"[demo] texture from tracked meshes (track): PSNR {psnr['subj01_tracked']:.2f} dB" in p.stdout
 
     # the texture from the calibrated rig and the studio-frame meshes covers the head: the
     # calibration is in the session's world frame (a rig in another frame sees ~4 %)
@@ -57,4 +70,4 @@ def test_demo_runs_every_stage_and_reports(tmp_path):
 
     again = _demo(ws)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "4 stage(s) done: 0 computed, 4 cache hit(s)" in again.stdout
+    assert "7 stage(s) done: 0 computed, 7 cache hit(s)" in again.stdout
