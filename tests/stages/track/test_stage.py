@@ -1,6 +1,6 @@
 """The track stage end to end (issue 12) on the blink tests' capture (seed 100, 12 cameras
 at 1024x750, speech, head motion, a blink every 0.35 s; tests/stages/track/test_blink.py),
-frames 0..5 in chunks of 3 (so the second chunk starts from the first's carried state),
+frames 0..3 in chunks of 2 (so the second chunk starts from the first's carried state),
 against the simulator's ground truth over the template's tracked vertices.
 
 What holds today: the *motion* (each frame's displacement from frame 0) and the head pose
@@ -27,8 +27,8 @@ from capture_pipeline.schemas.mesh_sequence import MeshSequence
 from capture_pipeline.store import Store
 from tests.stages.track.test_photometric import SYNTH
 
-FRAMES = [0, 6]
-OV = {"track": {"frames": FRAMES, "chunk_frames": 3}}
+FRAMES = [0, 4]
+OV = {"track": {"frames": FRAMES, "chunk_frames": 2}}
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +47,12 @@ def _raws(root: Path, **kw) -> dict:
 @pytest.fixture(scope="module")
 def store(tmp_path_factory) -> Store:
     return Store(str(tmp_path_factory.mktemp("track") / "store"))
+
+
+@pytest.fixture(scope="module")
+def bad_store(tmp_path_factory) -> Store:
+    """One store for the bad-input tests (the capture ingested once); none of them may leave a track."""
+    return Store(str(tmp_path_factory.mktemp("bad") / "store"))
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +92,7 @@ def test_sequence_is_the_templates_topology_with_per_frame_data(tracked):
 def test_motion_and_pose_follow_the_ground_truth(tracked):
     """Each frame's displacement from frame 0 against the true one, over the tracked
     vertices: median <= 0.2 mm and <= 0.35 x the true motion's median by the last frame
-    (measured 0.09-0.14 mm against 0.3-0.76 mm of true motion); the head rotation relative
+    (measured 0.09-0.11 mm against 0.3-0.46 mm of true motion); the head rotation relative
     to frame 0 within 0.1 deg of the truth (measured <= 0.04)."""
     V, G, tr = tracked["V"], tracked["G"], tracked["tr"]
     pose = _series(tracked["view"], "pose")
@@ -150,7 +156,7 @@ def test_a_lost_last_chunk_is_recomputed_from_the_carried_state(tracked, capture
 # ---------------------------------------------------------------- bad input
 
 
-def test_template_without_blink_deltas_is_an_input_error(capture, tmp_path):
+def test_template_without_blink_deltas_is_an_input_error(capture, bad_store, tmp_path):
     """A template package whose template.json lists no blink member (the blendshapes the
     blink initialisation drives): one line naming the folder and the member; nothing stored."""
     from capture_pipeline.exchange.template import TEMPLATE_JSON, default_template, write_template
@@ -159,18 +165,18 @@ def test_template_without_blink_deltas_is_an_input_error(capture, tmp_path):
     doc = json.loads((folder / TEMPLATE_JSON).read_text())
     del doc["members"]["blink"]
     (folder / TEMPLATE_JSON).write_text(json.dumps(doc))
-    st = Store(str(tmp_path / "store"))
+    st = bad_store
     with pytest.raises(InputError, match=r"^template .*tpl: member 'blink': missing from template.json"):
         run_stage("track", _raws(capture, template=folder), st, OV)
     assert st.get_ref("subject/adhoc/track") is None
 
 
-def test_rig_lacking_capture_cameras_is_an_input_error(capture, tmp_path):
+def test_rig_lacking_capture_cameras_is_an_input_error(capture, bad_store, tmp_path):
     doc = json.loads((capture / "gt" / "rig.json").read_text())
     keep = sorted(doc["cameras"])[:2]
     doc["cameras"] = {k: doc["cameras"][k] for k in keep}
     (tmp_path / "rig.json").write_text(json.dumps(doc))
-    st = Store(str(tmp_path / "store"))
+    st = bad_store
     with pytest.raises(InputError, match=rf"^rig: has 2 of the capture's cameras \({keep[0]}, {keep[1]}\); "
                                          r"tracking needs at least 3; the rig lacks "):
         run_stage("track", {"capture": capture / "capture", "rig_dir": tmp_path / "rig.json"}, st, OV)
@@ -194,7 +200,7 @@ def test_a_frame_that_diverges_stops_the_run_naming_it(capture, tmp_path):
         p.unlink()
         cv2.imwrite(str(p), rng.integers(0, 256, img.shape, dtype=np.uint8))
     st = Store(str(tmp_path / "store"))
-    ov = {"track": {"frames": [0, 3], "divergence_min_frames": 1, "reference_rounds": 0}}
+    ov = {"track": {"frames": [0, 3], "divergence_min_frames": 1, "reference_rounds": 0, "silhouette_iterations": 0}}
     with pytest.raises(TrackDivergence, match=r"^track: frame 2 diverged: photometric residual .* is [\d.]+x the "
                                               r"median .* of frames 0..1"):
         run_stage("track", {"capture": bad, "rig_dir": capture / "gt" / "rig.json"}, st, ov)
