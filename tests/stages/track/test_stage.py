@@ -200,7 +200,8 @@ def test_a_frame_that_diverges_stops_the_run_naming_it(capture, tmp_path):
         p.unlink()
         cv2.imwrite(str(p), rng.integers(0, 256, img.shape, dtype=np.uint8))
     st = Store(str(tmp_path / "store"))
-    ov = {"track": {"frames": [0, 3], "divergence_min_frames": 1, "reference_rounds": 0, "silhouette_iterations": 0}}
+    ov = {"track": {"frames": [0, 3], "divergence_min_frames": 1, "reference_rounds": 0,
+                    "silhouette_iterations": 0}}
     with pytest.raises(TrackDivergence, match=r"^track: frame 2 diverged: photometric residual .* is [\d.]+x the "
                                               r"median .* of frames 0..1"):
         run_stage("track", {"capture": bad, "rig_dir": capture / "gt" / "rig.json"}, st, ov)
