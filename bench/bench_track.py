@@ -118,7 +118,8 @@ def main() -> None:
                 motion_median_mm=round(float(np.median(motion[1:])), 3),
                 motion_p95_mm=round(float(np.percentile(motion[1:], 95)), 3),
                 blink_frames=int(blink_frames.sum()),
-                eyelids_blink_mean_mm=round(float(err[blink_frames][:, lids].mean()), 3) if blink_frames.any() else None,
+                eyelids_blink_mean_mm=(round(float(err[blink_frames][:, lids].mean()), 3)
+                                       if blink_frames.any() else None),
                 drift_last10_over_first10=round(float(err[-10:].mean() / err[:10].mean()), 3),
                 per_frame_mean_mm=[round(float(x), 3) for x in err.mean(axis=1)])
             if name == "blink_init":
