@@ -75,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     wsmod.init(out, rigs={"rig01": {"session": str(data / "session")}},
                subjects={"subj01": {"capture": str(data / "capture"), "rig": "rig01",
                                     "meshes": str(data / "gt" / "meshes"), **gt_tex},
-                         "subj01_tracked": {"capture": str(data / "capture"), "rig": "rig01", **gt_tex}},
+                         "subj01_tracked": {"capture": str(data / "capture"), "rig": "rig01", **gt_tex,
+                                            "gt_tracking": str(data / "gt" / "tracking.npz")}},
                stages=stages, force=True)
     try:
         ws = wsmod.load(out)

@@ -360,13 +360,19 @@ def track(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (COL
           frames: Optional[str] = typer.Option(None, help="frame range A:B (B exclusive)"),
           template: Optional[Path] = typer.Option(None, help="template package folder (default: the bundled "
                                                                "ICT head; docs/template-format.md)"),
+          gt: Optional[Path] = typer.Option(None, "--gt", help="synthetic captures: the simulator's gt/ folder "
+                                                                "(or its tracking.npz): adds the error per frame "
+                                                                "and on the template to the report"),
           store: Optional[str] = StoreOpt, set_: Optional[List[str]] = SetOpt):
     """Track the capture: one mesh per frame in the template's topology."""
     ov = _parse_set(set_, "track")
     fr = _frames(frames)
     if fr is not None:
         ov.setdefault("track", {})["frames"] = fr
-    _standalone("track", {"capture": capture_dir, "rig_dir": rig, "template": template}, out, store, ov)
+    if gt is not None and gt.is_dir():
+        gt = gt / "tracking.npz"
+    _standalone("track", {"capture": capture_dir, "rig_dir": rig, "template": template, "gt_tracking": gt},
+                out, store, ov)
 
 
 def main() -> None:

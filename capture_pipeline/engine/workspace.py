@@ -16,7 +16,9 @@ A workspace is a folder holding ``workspace.toml``::
     rig = "<rig_id>"
     meshes = "path"          # external per-frame mesh sequence (until tracking runs)
     registration = "path"    # first-frame registered mesh
-    template = "path"        # template mesh / texture / blink blendshape folder
+    template = "path"        # template package folder (docs/template-format.md)
+    gt_textures = "path"     # synthetic captures: true textures (texture QA only)
+    gt_tracking = "path"     # synthetic captures: gt/tracking.npz (track QA only)
 
     [stages.<stage>]         # config overrides for every subject / rig
     key = value
@@ -35,7 +37,7 @@ from pathlib import Path
 from capture_pipeline.errors import ConfigError
 
 RIG_RAW_KINDS = ("session", "rig_dir")
-SUBJECT_RAW_KINDS = ("capture", "meshes", "registration", "template", "gt_textures")
+SUBJECT_RAW_KINDS = ("capture", "meshes", "registration", "template", "gt_textures", "gt_tracking")
 EXECUTORS = ("serial", "process", "dask")
 FILENAME = "workspace.toml"
 

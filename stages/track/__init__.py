@@ -4,7 +4,8 @@ Gaussian Splatting for High-Fidelity 4D Head Capture", ECCV 2024, here on a mesh
 
 Inputs: ``ingest`` (frames through :class:`capture_pipeline.schemas.capture.FrameReader`),
 ``rig`` (``rig.json``), the template package (raw ``template`` folder, docs/template-format.md;
-the bundled ICT head when unset).  Per frame (``run.py``):
+the bundled ICT head when unset); for synthetic captures optionally ``gt_tracking`` (the
+simulator's ``gt/tracking.npz``), read by the QA alone (error per frame, heat map).  Per frame (``run.py``):
 
 1. frame A (the first tracked frame): :func:`stages.track.register.register_frame`
    (FaceMesh landmarks triangulated, rigid + identity + expression fit), the same model
@@ -105,7 +106,8 @@ from stages.track.run import finalize, n_frames, run_chunk  # noqa: E402  (run i
 
 register(Stage(
     name="track", level="subject",
-    inputs=(Input("ingest"), Input("rig", sources=("calibrate", "import_rig")), Raw("template", optional=True)),
+    inputs=(Input("ingest"), Input("rig", sources=("calibrate", "import_rig")), Raw("template", optional=True),
+            Raw("gt_tracking", optional=True)),
     config=Config, version=VERSION,
     chunked=Chunked(n_frames=n_frames, run_chunk=run_chunk, finalize=finalize, chunk_frames=CHUNK_FRAMES,
                     carry=True),

@@ -129,6 +129,9 @@ def report(res, inputs, cfg, chunks: list, cams, tpl, a: int, b: int) -> None:
     res.figure("head_pose", png(fig),
                caption="head pose over time (rotation vector, translation) from the stable regions")
 
+    if inputs.get("gt_tracking") is not None:
+        gt_report(res, inputs["gt_tracking"], verts, tpl, a, b)
+
     # wireframes: three views at the QA frame and at the strongest blink
     reader = FrameReader(inputs["ingest"])
     _, factor = _cams_factor(inputs, cfg, reader)
@@ -152,6 +155,61 @@ def report(res, inputs, cfg, chunks: list, cams, tpl, a: int, b: int) -> None:
         res.figure(f"wireframe_{key}", encode_png(strip),
                    caption=f"tracked mesh over {', '.join(cams[j].id for j in sorted(front))} at frame {a + k}"
                            + (f" (closure {blink[k, 0]:.2f} / {blink[k, 1]:.2f})" if key == "blink" else ""))
+
+
+def gt_report(res, raw, verts: np.ndarray, tpl, a: int, b: int) -> None:
+    """With the simulator's ``gt/tracking.npz`` (raw ``gt_tracking``): per-frame error over
+    the tracked vertices (mean, 95th percentile; lips and eyelids), the motion error (the
+    displacement from frame A against the true one), and the mean error per vertex drawn
+    on the template seen from the front."""
+    import io
+
+    (name,) = [f for f in raw.files() if f.endswith(".npz")] or [None]
+    if name is None:
+        from capture_pipeline.errors import InputError
+
+        raise InputError(f"{raw.location}: gt_tracking must be the simulator's tracking.npz")
+    with np.load(io.BytesIO(raw.read_bytes(name))) as d:
+        G = d["vertices"][a:b].astype(np.float64)
+    if G.shape != verts.shape:
+        from capture_pipeline.errors import InputError
+
+        raise InputError(f"{raw.location}/{name}: vertices of frames {a}..{b - 1} have shape {G.shape}, the "
+                         f"tracked sequence {verts.shape}")
+    tr = np.asarray(tpl.tracked_mask, bool)
+    err = np.linalg.norm(verts - G, axis=2)                                  # (F, V)
+    motion = np.linalg.norm((verts - verts[:1]) - (G - G[:1]), axis=2)
+    e = err[:, tr]
+    lips = tpl.region_mask("lips")[tr]
+    lids = (tpl.region_mask("eyelid_L") | tpl.region_mask("eyelid_R"))[tr]
+    res.metric("gt_mean_mm", float(e.mean()), threshold=0.3, unit="mm", headline=True,
+               label="mean vertex error against the ground truth (issue 12: <= 0.3)")
+    res.metric("gt_p95_mm", float(np.percentile(e, 95)), threshold=1.0, unit="mm",
+               label="95th percentile vertex error (issue 12: <= 1.0)")
+    res.metric("gt_lips_p95_mm", float(np.percentile(e[:, lips], 95)), threshold=1.0, unit="mm")
+    res.metric("gt_eyelids_p95_mm", float(np.percentile(e[:, lids], 95)), threshold=1.0, unit="mm")
+    res.metric("gt_motion_median_mm", float(np.median(motion[1:, tr])) if len(G) > 1 else 0.0, unit="mm",
+               label="median error of the displacement from frame A")
+    x = np.arange(a, b)
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.plot(x, e.mean(axis=1), label="mean")
+    ax.plot(x, np.percentile(e, 95, axis=1), label="95th percentile")
+    ax.plot(x, np.median(motion[:, tr], axis=1), label="motion error (median)")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("mm")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    res.figure("gt_error", png(fig), caption="vertex error against the ground truth per frame (tracked region)")
+    rest = np.asarray(tpl.vertices, np.float64)[tr]
+    order = np.argsort(rest[:, 2])                                           # back to front
+    fig, ax = plt.subplots(figsize=(5, 5))
+    sc = ax.scatter(rest[order, 0], rest[order, 1], c=e.mean(axis=0)[order], s=1.5, cmap="viridis",
+                    vmin=0, vmax=max(float(np.percentile(e, 99)), 1e-6))
+    ax.set_aspect("equal")
+    ax.axis("off")
+    fig.colorbar(sc, ax=ax, label="mean error (mm)")
+    fig.tight_layout()
+    res.figure("gt_error_map", png(fig), caption="mean vertex error over the frames, on the template (front view)")
 
 
 def _cams_factor(inputs, cfg, reader):

@@ -206,3 +206,27 @@ def test_a_frame_that_diverges_stops_the_run_naming_it(capture, tmp_path):
                                               r"median .* of frames 0..1"):
         run_stage("track", {"capture": bad, "rig_dir": capture / "gt" / "rig.json"}, st, ov)
     assert st.get_ref("subject/adhoc/track") is None
+
+
+@pytest.mark.slow
+def test_gt_report_measures_the_error_against_the_simulator(tracked, capture):
+    """The QA's ground-truth section (raw ``gt_tracking``, the simulator's tracking.npz):
+    its mean and 95th percentile are the errors computed here, and it draws the error per
+    frame and on the template; a tracking.npz of other frames is one line naming it."""
+    from capture_pipeline.engine.stage import Result
+    from capture_pipeline.engine.testing import DirFolder
+    from capture_pipeline.exchange.template import default_template
+    from stages.track.qa import gt_report
+
+    V, G, tr = tracked["V"], tracked["G"], tracked["tr"]
+    res = Result(schema="mesh_sequence")
+    gt_report(res, DirFolder(capture / "gt" / "tracking.npz"), V, default_template(), *FRAMES)
+    err = np.linalg.norm(V[:, tr] - G[:, tr], axis=2)
+    assert res.metrics["gt_mean_mm"].value == pytest.approx(err.mean(), rel=1e-9)
+    assert res.metrics["gt_p95_mm"].value == pytest.approx(np.percentile(err, 95), rel=1e-9)
+    assert res.metrics["gt_mean_mm"].ok is False          # issue 12's 0.3 mm: not met yet (see the xfail)
+    assert {"gt_error", "gt_error_map"} <= set(res.figures)
+    with pytest.raises(InputError, match=r"tracking.npz: vertices of frames 0..3 have shape \(4, \d+, 3\), the "
+                                         r"tracked sequence \(3, "):
+        gt_report(Result(schema="mesh_sequence"), DirFolder(capture / "gt" / "tracking.npz"), V[:3],
+                  default_template(), 0, 4)
