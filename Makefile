@@ -40,8 +40,12 @@ lint: setup
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports --no-cache
 
+# the tests in TEST_WORKERS processes, a file per worker at a time (module fixtures, e.g. one
+# tracked take, are built once); most of the suite's time is single-threaded rendering and
+# calibration, so two workers on CI's two cores halve it
+TEST_WORKERS ?= 2
 test: setup sysdeps-test lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test-fast: setup lint
 	$(BIN)/python -m pytest -q -m "not slow"
