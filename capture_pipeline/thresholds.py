@@ -126,3 +126,22 @@ TRACK_BLINK_OPEN_MAX_WEIGHT = 0.3
 TRACK_DIVERGENCE_RATIO = 20.0
 #: Frames tracked before the divergence test applies (the median needs a few).
 TRACK_DIVERGENCE_MIN_FRAMES = 5
+
+# ---------------------------------------------------------------- blend
+# (stages/blend; tests/stages/blend, issue 13)
+#: Texels with alpha 1 (full coverage inside the template's mask) against the input texture:
+#: the issue's 60 dB (the stage copies their half floats, so it measures bit for bit).
+BLEND_UNCHANGED_MIN_PSNR_DB = 60.0
+#: Colour step across the blend boundary (and across UV seams of the blended texture) at
+#: most this multiple of the step beside it: the texture QA's seam bound (issue 13).
+BLEND_BOUNDARY_RATIO_MAX = 1.5
+#: CIEDE2000 between the toned template's skin and the subject's (issue 13: 2.5 in a band
+#: beside the boundary; ~1 is the just-noticeable difference).
+BLEND_TONE_DE_MAX = 2.5
+
+# ---------------------------------------------------------------- align
+# (stages/align; tests/stages/align, issue 13)
+#: Weighted RMS residual (mm) of a frame's stable region after its rigid fit to the
+#: subject's reference above which the QA flags the frame: the simulator's ground-truth
+#: meshes leave ~0.1 mm (soft tissue on the stable region), a tracker's ~0.2-0.5 mm.
+ALIGN_RESIDUAL_MAX_MM = 1.0

@@ -31,6 +31,8 @@ BUILTIN: tuple[str, ...] = (
     "stages.import_meshes",
     "stages.track",
     "stages.texture",
+    "stages.blend",
+    "stages.align",
 )
 
 #: The entry-point group through which installed distributions add stages.

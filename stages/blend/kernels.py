@@ -1,0 +1,174 @@
+"""One frame's blend: the alpha, the multi-band blend across its edge, the composite.
+
+Arrays (``R`` the texture's resolution, row 0 at the top):
+
+- ``tex (R, R, 4) float32``: the texture stage's linear RGB and coverage ``A`` in [0, 1];
+- ``fm (R, R) float32``: the template's alpha mask, feathered (:func:`feathered_mask`);
+- ``P (R, R, 3) float32``: the toned template albedo (linear RGB);
+- result: planes ``(3, R, R) float16`` (the EXR's) and the alpha ``a (R, R) float32``.
+
+Method: ``a = fm x A x e``, ``e`` the feathered indicator of ``A > 0``
+(:func:`observed_feather`: the alpha reaches 0 smoothly where the coverage stops, e.g.
+inside the mouth); in the log domain (skin colour is a product of albedo and light,
+and a low band carried across the edge must not push a dark template texel below 0),
+``D = log(T + eps) - log(P + eps)`` where ``a > 0`` (0 elsewhere: no captured colour, not
+even the texture stage's nearest-colour fill, reaches the template side);
+a Laplacian pyramid of ``D`` blended with the Gaussian pyramid of ``a`` (Burt & Adelson,
+"A multiresolution spline with application to image mosaics", ACM TOG 2(4), 1983; the
+pyramids of Burt & Adelson, IEEE Trans. Communications 1983, by ``cv2.pyrDown`` /
+``cv2.pyrUp``): since the pyramids are linear,
+``log B = sum_l G_l(a) L_l(log T) + (1 - G_l(a)) L_l(log P) = log P + collapse(G_l(a)
+L_l(D))``, one pyramid instead of two.  The result is ``a T + (1 - a) B``: exactly ``T``
+where ``a = 1`` (texels fully covered inside the mask keep the texture stage's half floats
+bit for bit) and the same ``exp(log(P + eps)) - eps`` in every frame wherever the
+pyramids' finite (5-tap) support of the mask does not reach (:func:`reach`), so the
+template region is the same every frame.  The full-resolution level is fused into two
+compiled passes (:func:`_prepare`, :func:`_compose`); every output element is written by
+one iteration, so the bytes do not depend on the thread count.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from capture_pipeline.imaging.half import half_bits
+from capture_pipeline.jit import njit, prange
+
+
+def auto_levels(R: int) -> int:
+    """Pyramid levels for a texture of ``R`` texels: the coarsest band ~``R / 64`` texels
+    wide (3 at 512, 4 at 1K, 7 at 8K), so the transition scales with the layout."""
+    return int(np.clip(round(np.log2(R / 64)), 1, 8))
+
+
+def _feather(m: np.ndarray, sigma: float) -> np.ndarray:
+    """``min(m, clip(2 blur(m) - 1, 0, 1))``: 0 at the edge of ``m``'s support, 1 about two
+    ``sigma`` inside, never above ``m``; the blur on a grid of at most 1024 texels (area
+    means down, bilinear up: a feather of a few texels at 1K is smooth at 8K too)."""
+    R = m.shape[0]
+    if sigma <= 0:
+        return m
+    d = max(1, R // 1024)
+    small = m if d == 1 else cv2.resize(m, (R // d, R // d), interpolation=cv2.INTER_AREA)
+    b = cv2.GaussianBlur(small, (0, 0), sigma / d, borderType=cv2.BORDER_REFLECT)
+    if d > 1:
+        b = cv2.resize(b, (R, R), interpolation=cv2.INTER_LINEAR)
+    e = np.minimum(m, np.clip(2.0 * b - 1.0, 0.0, 1.0))
+    e[e > 1.0 - 1e-4] = 1.0
+    e[e < 1e-6] = 0.0
+    return np.ascontiguousarray(e, dtype=np.float32)
+
+
+def observed_feather(coverage: np.ndarray, feather: float) -> np.ndarray:
+    """``(R, R) float32``: the feathered indicator of the observed texels (coverage > 0),
+    so the alpha falls to 0 smoothly where the capture's coverage stops."""
+    R = coverage.shape[0]
+    return _feather((coverage > 0).astype(np.float32), float(feather) * R)
+
+
+def feathered_mask(alpha: np.ndarray, R: int, feather: float) -> np.ndarray:
+    """The template's alpha ``(S', S')`` in [0, 1] at ``R``, feathered inwards:
+    ``min(m, clip(2 blur(m) - 1, 0, 1))`` with a Gaussian of sigma ``feather x R`` texels
+    (0 at the mask's edge, 1 about two sigmas inside; never above the mask itself), values
+    within 1e-4 of 1 set to 1."""
+    m = alpha.astype(np.float32)
+    if m.shape[0] != R:
+        interp = cv2.INTER_AREA if R < m.shape[0] else cv2.INTER_LINEAR
+        m = cv2.resize(m, (R, R), interpolation=interp)
+    return _feather(np.ascontiguousarray(np.clip(m, 0.0, 1.0), dtype=np.float32), float(feather) * R)
+
+
+def reach(fm: np.ndarray, levels: int) -> np.ndarray:
+    """``(R, R)`` bool: texels the blend of any frame can change (the support of the
+    mask ``fm > 0`` through the pyramids of :func:`blend_frame`); elsewhere the result is
+    the toned template exactly."""
+    s = [(fm > 0).astype(np.float32)]
+    for _ in range(levels):
+        s.append((cv2.pyrDown(s[-1]) > 0).astype(np.float32))
+    acc = s[-1]
+    for lv in range(levels - 1, -1, -1):
+        h, w = s[lv].shape
+        up = cv2.pyrUp(acc, dstsize=(w, h))
+        # the detail term at this level reaches where the weights and pyrUp(D_{l+1}) do
+        acc = ((up > 0) | (s[lv] > 0)).astype(np.float32)
+    return acc > 0
+
+
+#: Offset (linear) under the logarithm of the blend: far below any skin or hair value
+#: (8-bit sRGB code 1 is 3e-4) and keeps ``log`` finite on black texels.
+LOG_EPS = 1e-4
+
+
+def log_template(P: np.ndarray) -> np.ndarray:
+    """``log(P + LOG_EPS)`` (float32), the template side of :func:`blend_frame`."""
+    return np.log(np.maximum(P, 0.0) + np.float32(LOG_EPS)).astype(np.float32)
+
+
+@njit(cache=True, parallel=True)
+def _prepare(tex, fm, e, logP, a, d):
+    R = tex.shape[0]
+    eps = np.float32(LOG_EPS)
+    for i in prange(R):
+        for j in range(R):
+            c = min(max(tex[i, j, 3], np.float32(0)), np.float32(1))
+            w = fm[i, j] * c * e[i, j]
+            if fm[i, j] >= np.float32(1) and c >= np.float32(1) and e[i, j] >= np.float32(1):
+                w = np.float32(1)
+            a[i, j] = w
+            for k in range(3):
+                if w > np.float32(0):
+                    d[i, j, k] = np.log(max(tex[i, j, k], np.float32(0)) + eps) - logP[i, j, k]
+                else:
+                    d[i, j, k] = np.float32(0)
+
+
+@njit(cache=True, parallel=True)
+def _compose(tex, logP, a, upacc, d0, upd1, out):
+    R = tex.shape[0]
+    eps = np.float32(LOG_EPS)
+    for i in prange(R):
+        for j in range(R):
+            w = a[i, j]
+            for k in range(3):
+                t = tex[i, j, k]
+                if w >= np.float32(1):
+                    v = t
+                else:
+                    b = np.exp(logP[i, j, k] + upacc[i, j, k] + w * (d0[i, j, k] - upd1[i, j, k])) - eps
+                    # w t + (1 - w) b: exactly b where w = 0 (0 t = 0), whatever t is
+                    v = max(w * t + (np.float32(1) - w) * b, np.float32(0))
+                out[k, i, j] = half_bits(v)
+
+
+def blend_frame(tex: np.ndarray, fm: np.ndarray, logP: np.ndarray, levels: int, feather: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """One frame (module doc; ``logP`` = :func:`log_template` of the toned template):
+    ``(planes (3, R, R) float16, a (R, R) float32)``."""
+    R = tex.shape[0]
+    tex = np.ascontiguousarray(tex, dtype=np.float32)
+    a = np.empty((R, R), np.float32)
+    d0 = np.empty((R, R, 3), np.float32)
+    e = observed_feather(tex[:, :, 3], feather)
+    _prepare(tex, fm, e, logP, a, d0)
+    del e
+    zeros = None
+    if levels <= 0:
+        zeros = np.zeros((R, R, 3), np.float32)
+        upacc = upd1 = zeros
+    else:
+        D, A = [d0], [a]
+        for _ in range(levels):
+            D.append(cv2.pyrDown(D[-1]))
+            A.append(cv2.pyrDown(A[-1]))
+        acc = D[levels] * A[levels][:, :, None]
+        for lv in range(levels - 1, 0, -1):
+            h, w = D[lv].shape[:2]
+            lap = D[lv] - cv2.pyrUp(D[lv + 1], dstsize=(w, h))
+            acc = cv2.pyrUp(acc, dstsize=(w, h)) + A[lv][:, :, None] * lap
+        upacc = cv2.pyrUp(acc, dstsize=(R, R))
+        upd1 = cv2.pyrUp(D[1], dstsize=(R, R))
+        del D, A, acc
+    out = np.empty((3, R, R), np.float16)
+    _compose(tex, logP, a, upacc, d0, upd1, out.view(np.uint16))
+    return out, a
