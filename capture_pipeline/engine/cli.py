@@ -2,7 +2,7 @@
 
 Workspace commands: ``init``, ``run``, ``status``, ``report``; store commands: ``show``,
 ``checkout``, ``verify``, ``gc``; stages on their own: ``ingest``, ``calibrate``,
-``texture``; the simulator: ``synth``.  Every :class:`PipelineError` is caught here,
+``texture``, ``blend``, ``align``; the simulator: ``synth``.  Every :class:`PipelineError` is caught here,
 printed as one line and turned into its exit code (2 for bad config or input).
 """
 
@@ -373,6 +373,53 @@ def track(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (COL
         gt = gt / "tracking.npz"
     _standalone("track", {"capture": capture_dir, "rig_dir": rig, "template": template, "gt_tracking": gt},
                 out, store, ov)
+
+
+TemplateOpt = typer.Option(None, "--template", help="template package folder (docs/template-format.md; "
+                           "default: the bundled ICT template)")
+
+
+@app.command()
+def blend(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (COLMAP text model or rig.json)"),
+          meshes: Optional[Path] = typer.Option(None, help="folder of per-frame OBJ/PLY meshes in the template "
+                                                "topology (default: the track stage's meshes of the capture)"),
+          out: Path = typer.Option(..., help="output folder (one complete EXR + PNG preview per frame)"),
+          template: Optional[Path] = TemplateOpt,
+          resolution: Optional[int] = typer.Option(None, help="texture size (512 ... 8192)"),
+          frames: Optional[str] = typer.Option(None, help="frame range A:B (B exclusive)"),
+          store: Optional[str] = StoreOpt, set_: Optional[List[str]] = SetOpt):
+    """Complete every frame's texture: template alpha x coverage, the template albedo toned to
+    the subject, multi-band blended (textures the frames first, or reuses them from the store)."""
+    ov = _parse_set(set_, "blend")
+    t = {}
+    if resolution is not None:
+        t["resolution"] = resolution
+    if frames is not None:
+        t["frames"] = _frames(frames)
+    if t:
+        ov["texture"] = t
+    raws = {"capture": capture_dir, "rig_dir": rig, "meshes": meshes, "template": template}
+    _standalone("blend", raws, out, store, ov)
+
+
+@app.command()
+def align(capture_dir: Optional[Path] = typer.Argument(None, help="a capture to track (with --rig) when no "
+                                                               "--meshes are given"),
+          meshes: Optional[Path] = typer.Option(None, help="folder of per-frame OBJ/PLY meshes in the template "
+                                                "topology"),
+          rig: Optional[Path] = typer.Option(None, help="rig folder, to track the capture"),
+          out: Path = typer.Option(..., help="output folder (aligned mesh sequence, head pose, residuals)"),
+          template: Optional[Path] = TemplateOpt,
+          scale: bool = typer.Option(False, "--scale", help="fit a scale per frame too (similarity)"),
+          store: Optional[str] = StoreOpt, set_: Optional[List[str]] = SetOpt):
+    """Align every frame's mesh rigidly to the template's canonical frame; keep the head pose."""
+    ov = _parse_set(set_, "align")
+    if scale:
+        ov.setdefault("align", {})["scale"] = True
+    if meshes is None and (capture_dir is None or rig is None):
+        raise ConfigError("align: give --meshes DIR, or a CAPTURE_DIR with --rig RIG to track it")
+    raws = {"meshes": meshes, "template": template, "capture": capture_dir, "rig_dir": rig if meshes is None else None}
+    _standalone("align", raws, out, store, ov)
 
 
 def main() -> None:
