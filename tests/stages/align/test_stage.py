@@ -207,11 +207,11 @@ def test_robust_weights_keep_the_head_still_when_the_jaw_opens():
     kept in the stable region and a deliberately wide stable sigma (3 mm, so jaw-moved
     vertices enter it): with Huber IRLS the head pose moves < 0.02 deg; a plain weighted
     least-squares fit (0 iterations) tilts it more."""
+    from capture_pipeline.exchange.template import default_template
     from fixtures.head import make_head
     from stages.align import Config
     from stages.align.fit import stable_weights
     from stages.align.run import fit_sequence
-    from capture_pipeline.exchange.template import default_template
 
     head = make_head(np.random.default_rng([2, 1]))
     n = 30
