@@ -37,7 +37,8 @@ def test_demo_runs_every_stage_and_reports(tmp_path):
     hits = {e["node"] for e in events if e["event"] == "cache_hit"}
     assert ended - {"subject/subj01_tracked/ingest"} == {
         "rig/rig01/calibrate", "subject/subj01/ingest", "subject/subj01/import_meshes", "subject/subj01/texture",
-        "subject/subj01_tracked/track", "subject/subj01_tracked/texture"}
+        "subject/subj01_tracked/track", "subject/subj01_tracked/texture",
+        "subject/subj01/blend", "subject/subj01/align", "subject/subj01_tracked/blend", "subject/subj01_tracked/align"}
     assert "subject/subj01_tracked/ingest" in ended | hits   # the same capture: one ingest artifact
     # the second subject is tracked, not imported, and its texture is scored like the first's:
     # measured 45.8 dB from the true meshes, 36.5 dB from the tracked ones (512 texels, 1/8 scale)
@@ -70,4 +71,4 @@ def test_demo_runs_every_stage_and_reports(tmp_path):
 
     again = _demo(ws)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert "7 stage(s) done: 0 computed, 7 cache hit(s)" in again.stdout
+    assert "11 stage(s) done: 0 computed, 11 cache hit(s)" in again.stdout

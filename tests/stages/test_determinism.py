@@ -44,5 +44,5 @@ def test_serial_and_dask_give_identical_artifacts(capture, tmp_path):
     a = _run(tmp_path / "serial", capture, "serial")
     b = _run(tmp_path / "dask", capture, "dask")
     assert set(a) == {"rig/r/calibrate", "subject/s/ingest", "subject/s/import_meshes",
-                      "subject/s/texture"}
+                      "subject/s/texture", "subject/s/blend", "subject/s/align"}
     assert a == b
