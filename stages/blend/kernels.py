@@ -55,16 +55,60 @@ def _feather(m: np.ndarray, sigma: float) -> np.ndarray:
     if d > 1:
         b = cv2.resize(b, (R, R), interpolation=cv2.INTER_LINEAR)
     e = np.minimum(m, np.clip(2.0 * b - 1.0, 0.0, 1.0))
-    e[e > 1.0 - 1e-4] = 1.0
-    e[e < 1e-6] = 0.0
-    return np.ascontiguousarray(e, dtype=np.float32)
+    return np.ascontiguousarray(_snap(e), dtype=np.float32)
+
+
+def _snap(e: np.ndarray) -> np.ndarray:
+    e[e > np.float32(1.0 - 1e-4)] = 1.0
+    e[e < np.float32(1e-6)] = 0.0
+    return e
+
+
+@njit(cache=True, parallel=True)
+def _observed_blocks(cov, d, out):
+    """``out (R / d, R / d)``: the fraction of each ``d x d`` block's texels with coverage > 0."""
+    S = out.shape[0]
+    inv = np.float32(1.0) / np.float32(d * d)
+    for i in prange(S):
+        for j in range(S):
+            n = 0
+            for y in range(i * d, i * d + d):
+                for x in range(j * d, j * d + d):
+                    if cov[y, x] > np.float32(0):
+                        n += 1
+            out[i, j] = np.float32(n) * inv
+
+
+def observed_blur(coverage: np.ndarray, feather: float, out: np.ndarray | None = None) -> np.ndarray:
+    """``(R, R) float32``: the observed texels' indicator (coverage > 0) blurred by a Gaussian
+    of sigma ``feather x R`` texels, on a grid of at most 1024 (block fractions down,
+    bilinear up, into ``out`` when given)."""
+    R = coverage.shape[0]
+    d = max(1, R // 1024)
+    if d == 1:
+        small = (coverage > 0).astype(np.float32)
+    else:
+        small = np.empty((R // d, R // d), np.float32)
+        _observed_blocks(coverage, d, small)
+    sigma = float(feather) * R / d
+    b = cv2.GaussianBlur(small, (0, 0), sigma, borderType=cv2.BORDER_REFLECT) if sigma > 0 else small
+    if d == 1:
+        if out is None:
+            return b
+        out[...] = b
+        return out
+    return cv2.resize(b, (R, R), dst=out, interpolation=cv2.INTER_LINEAR)
 
 
 def observed_feather(coverage: np.ndarray, feather: float) -> np.ndarray:
-    """``(R, R) float32``: the feathered indicator of the observed texels (coverage > 0),
-    so the alpha falls to 0 smoothly where the capture's coverage stops."""
-    R = coverage.shape[0]
-    return _feather((coverage > 0).astype(np.float32), float(feather) * R)
+    """``(R, R) float32``: the feathered indicator of the observed texels, ``clip(2 b - 1, 0,
+    1)`` of :func:`observed_blur` where the coverage is > 0, else 0 (values within 1e-4 of 1
+    set to 1): the alpha falls to 0 smoothly where the capture's coverage stops.  The
+    compiled pass computes the same values in place."""
+    b = observed_blur(coverage, feather)
+    e = np.where(coverage > 0, np.clip(np.float32(2) * b - np.float32(1), np.float32(0), np.float32(1)),
+                 np.float32(0)).astype(np.float32)
+    return _snap(e)
 
 
 def feathered_mask(alpha: np.ndarray, R: int, feather: float) -> np.ndarray:
@@ -106,14 +150,22 @@ def log_template(P: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, parallel=True)
-def _prepare(tex, fm, e, logP, a, d):
+def _prepare(tex, fm, blur, logP, a, d):
     R = tex.shape[0]
     eps = np.float32(LOG_EPS)
     for i in prange(R):
         for j in range(R):
             c = min(max(tex[i, j, 3], np.float32(0)), np.float32(1))
-            w = fm[i, j] * c * e[i, j]
-            if fm[i, j] >= np.float32(1) and c >= np.float32(1) and e[i, j] >= np.float32(1):
+            # observed_feather's value, in place
+            e = np.float32(0)
+            if tex[i, j, 3] > np.float32(0):
+                e = min(max(np.float32(2) * blur[i, j] - np.float32(1), np.float32(0)), np.float32(1))
+                if e > np.float32(1.0 - 1e-4):
+                    e = np.float32(1)
+                elif e < np.float32(1e-6):
+                    e = np.float32(0)
+            w = fm[i, j] * c * e
+            if fm[i, j] >= np.float32(1) and c >= np.float32(1) and e >= np.float32(1):
                 w = np.float32(1)
             a[i, j] = w
             for k in range(3):
@@ -141,34 +193,62 @@ def _compose(tex, logP, a, upacc, d0, upd1, out):
                 out[k, i, j] = half_bits(v)
 
 
+class Blender:
+    """:func:`blend_frame` with its work arrays kept from frame to frame (a chunk's frames
+    share one resolution): fresh gigabyte arrays per 8K frame cost more in page faults than
+    the arithmetic.  ``__call__`` returns planes that the next call overwrites."""
+
+    def __init__(self, R: int, levels: int, feather: float):
+        self.R, self.levels, self.feather = R, max(0, int(levels)), float(feather)
+        f32 = np.float32
+        self.a = np.empty((R, R), f32)
+        self.blur = np.empty((R, R), f32)
+        self.d0 = np.empty((R, R, 3), f32)
+        self.upacc = np.zeros((R, R, 3), f32)
+        self.upd1 = np.zeros((R, R, 3), f32) if self.levels else self.upacc
+        self.out = np.empty((3, R, R), np.float16)
+        sizes = [R]
+        for _ in range(self.levels):
+            sizes.append((sizes[-1] + 1) // 2)
+        self.sizes = sizes
+        self.D = [self.d0] + [np.empty((n, n, 3), f32) for n in sizes[1:]]
+        self.A = [self.a] + [np.empty((n, n), f32) for n in sizes[1:]]
+        # per level 1..L-1: pyrUp of the level below, and the accumulated blend
+        self.U = {lv: np.empty((sizes[lv], sizes[lv], 3), f32) for lv in range(1, self.levels)}
+        self.ACC = {lv: np.empty((sizes[lv], sizes[lv], 3), f32) for lv in range(1, self.levels)}
+
+    def __call__(self, tex: np.ndarray, fm: np.ndarray, logP: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R, L = self.R, self.levels
+        if tex.shape != (R, R, 4):
+            raise ValueError(f"Blender: texture {tex.shape}, expected ({R}, {R}, 4)")
+        tex = np.ascontiguousarray(tex, dtype=np.float32)
+        observed_blur(tex[:, :, 3], self.feather, out=self.blur)
+        _prepare(tex, fm, self.blur, logP, self.a, self.d0)
+        if L > 0:
+            D, A = self.D, self.A
+            for lv in range(L):
+                cv2.pyrDown(D[lv], dst=D[lv + 1])
+                cv2.pyrDown(A[lv], dst=A[lv + 1])
+            acc = D[L] * A[L][:, :, None]
+            for lv in range(L - 1, 0, -1):
+                n = self.sizes[lv]
+                up, out = self.U[lv], self.ACC[lv]
+                cv2.pyrUp(D[lv + 1], dst=up, dstsize=(n, n))
+                np.subtract(D[lv], up, out=up)
+                np.multiply(up, A[lv][:, :, None], out=up)
+                cv2.pyrUp(acc, dst=out, dstsize=(n, n))
+                np.add(out, up, out=out)
+                acc = out
+            cv2.pyrUp(acc, dst=self.upacc, dstsize=(R, R))
+            cv2.pyrUp(D[1], dst=self.upd1, dstsize=(R, R))
+        _compose(tex, logP, self.a, self.upacc, self.d0, self.upd1, self.out.view(np.uint16))
+        return self.out, self.a
+
+
 def blend_frame(tex: np.ndarray, fm: np.ndarray, logP: np.ndarray, levels: int, feather: float
                 ) -> tuple[np.ndarray, np.ndarray]:
     """One frame (module doc; ``logP`` = :func:`log_template` of the toned template):
-    ``(planes (3, R, R) float16, a (R, R) float32)``."""
-    R = tex.shape[0]
-    tex = np.ascontiguousarray(tex, dtype=np.float32)
-    a = np.empty((R, R), np.float32)
-    d0 = np.empty((R, R, 3), np.float32)
-    e = observed_feather(tex[:, :, 3], feather)
-    _prepare(tex, fm, e, logP, a, d0)
-    del e
-    zeros = None
-    if levels <= 0:
-        zeros = np.zeros((R, R, 3), np.float32)
-        upacc = upd1 = zeros
-    else:
-        D, A = [d0], [a]
-        for _ in range(levels):
-            D.append(cv2.pyrDown(D[-1]))
-            A.append(cv2.pyrDown(A[-1]))
-        acc = D[levels] * A[levels][:, :, None]
-        for lv in range(levels - 1, 0, -1):
-            h, w = D[lv].shape[:2]
-            lap = D[lv] - cv2.pyrUp(D[lv + 1], dstsize=(w, h))
-            acc = cv2.pyrUp(acc, dstsize=(w, h)) + A[lv][:, :, None] * lap
-        upacc = cv2.pyrUp(acc, dstsize=(R, R))
-        upd1 = cv2.pyrUp(D[1], dstsize=(R, R))
-        del D, A, acc
-    out = np.empty((3, R, R), np.float16)
-    _compose(tex, logP, a, upacc, d0, upd1, out.view(np.uint16))
-    return out, a
+    ``(planes (3, R, R) float16, a (R, R) float32)``, new arrays (:class:`Blender` keeps
+    them across frames)."""
+    planes, a = Blender(tex.shape[0], levels, feather)(tex, fm, logP)
+    return planes, a

@@ -18,7 +18,7 @@ from capture_pipeline.engine.stage import Result
 from capture_pipeline.errors import InputError
 from capture_pipeline.schemas.mesh_sequence import MeshSequence
 from capture_pipeline.schemas.template import Template
-from stages.blend.kernels import auto_levels, blend_frame, feathered_mask, log_template, reach
+from stages.blend.kernels import Blender, auto_levels, feathered_mask, log_template, reach
 from stages.blend.template_input import load_template
 from stages.blend.tone import skin_texels, subject_tone, to_grid, tone_albedo
 
@@ -172,7 +172,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     qa = min(max(cfg.qa_frame, all_frames[0]), all_frames[-1])
     qa = min(all_frames, key=lambda f: abs(f - qa))
     R = None
-    fm = P = supp = None
+    fm = P = supp = blender = None
     alphas, digests = [], {}
     encoder = ThreadPoolExecutor(max_workers=1)
     try:
@@ -186,12 +186,13 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
                 fm = feathered_mask(t.alpha_weight(), R, cfg.feather)
                 P = log_template(to_grid(tn.toned, R))
                 supp = reach(fm, levels_for(cfg, R))
+                blender = Blender(R, levels_for(cfg, R), cfg.feather)
                 res.timing("setup", time.perf_counter() - t0)
             elif tex.shape[0] != R:
                 raise InputError(f"texture textures/{f:06d}.exr: {tex.shape[0]} texels square, frame "
                                  f"{frames[0]} has {R}: one resolution per texture artifact")
             t0 = time.perf_counter()
-            planes, a = blend_frame(tex, fm, P, levels_for(cfg, R), cfg.feather)
+            planes, a = blender(tex, fm, P)
             res.timing("blend", time.perf_counter() - t0)
             t0 = time.perf_counter()
             exr = encoder.submit(encode_exr_planes, planes, ("R", "G", "B"), "half")
