@@ -58,6 +58,9 @@ def init(root: Path = typer.Argument(..., help="workspace folder to create"),
          gt_textures: Optional[Path] = typer.Option(
              None, "--gt-textures", help="ground-truth textures <frame>.exr for that subject (a synthetic "
              "capture's OUT/gt/textures): the texture report adds error maps and PSNR/SSIM"),
+         template: Optional[Path] = typer.Option(
+             None, "--template", help="a template package for that subject (docs/template-format.md; "
+             "default: the bundled ICT template): blend and align read it"),
          force: bool = typer.Option(False, help="overwrite an existing workspace.toml")):
     """Create a workspace (workspace.toml) and say what to run next."""
     from capture_pipeline.engine import workspace as wsmod
@@ -73,9 +76,11 @@ def init(root: Path = typer.Argument(..., help="workspace folder to create"),
             subjects["subj01"]["meshes"] = str(meshes.absolute())
         if gt_textures:
             subjects["subj01"]["gt_textures"] = str(gt_textures.absolute())
-    elif meshes or gt_textures:
-        raise ConfigError(f"init: --{'meshes' if meshes else 'gt-textures'} belongs to a subject: "
-                          "expected --capture too")
+        if template:
+            subjects["subj01"]["template"] = str(template.absolute())
+    elif meshes or gt_textures or template:
+        which = "meshes" if meshes else "gt-textures" if gt_textures else "template"
+        raise ConfigError(f"init: --{which} belongs to a subject: expected --capture too")
     p = wsmod.init(root, rigs, subjects, force=force)
     _echo(f"wrote {p}\nnext: capture-pipeline run --workspace {root}")
 
