@@ -303,6 +303,28 @@ def test_template_missing_a_file(stored, tmp_path):
     assert not any(k.endswith("/align") for k in store.refs())
 
 
+def test_template_uvs_outside_the_layout(stored, tmp_path):
+    """A template whose UVs leave [0, 1]^2 (an unpacked second UDIM tile): one line naming
+    the member, the span and the fix; nothing stored for align."""
+    import shutil
+
+    from capture_pipeline.exchange.template import DEFAULT_TEMPLATE
+
+    root, _, _ = stored
+    tpl = tmp_path / "tpl"
+    shutil.copytree(DEFAULT_TEMPLATE, tpl)
+    with np.load(tpl / "mesh.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["uvs"] = arrays["uvs"] * np.float32(2.0)
+    (tpl / "mesh.npz").unlink()
+    np.savez_compressed(tpl / "mesh.npz", **arrays)
+    store = Store(str(tmp_path / "store"))
+    with pytest.raises(InputError, match=rf"^template {tpl}: member 'mesh': 'uvs' span \[0.003748, 1.993\], "
+                                         r"expected one square layout in \[0, 1\]\^2 \(multi-tile UVs: pack them"):
+        run_stage("align", {"meshes": root / "gt" / "meshes", "template": tpl}, store)
+    assert not any(k.endswith("/align") for k in store.refs())
+
+
 @pytest.mark.slow
 def test_cli(stored, tmp_path):
     """`capture-pipeline align --meshes DIR --out OUT` exits 0 (a cache hit on the stored
