@@ -143,5 +143,6 @@ BLEND_TONE_DE_MAX = 2.5
 # (stages/align; tests/stages/align, issue 13)
 #: Weighted RMS residual (mm) of a frame's stable region after its rigid fit to the
 #: subject's reference above which the QA flags the frame: the simulator's ground-truth
-#: meshes leave ~0.1 mm (soft tissue on the stable region), a tracker's ~0.2-0.5 mm.
+#: meshes leave 0.05-0.09 mm (expressions and soft tissue on the stable region; a tracker's
+#: noise adds its own, ~0.1-0.2 mm on the issue-12 measurements).
 ALIGN_RESIDUAL_MAX_MM = 1.0

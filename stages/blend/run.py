@@ -200,8 +200,10 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             S = min(cfg.stats_size, R)
             alphas.append(to_grid(a, S).astype(np.float16))
             # the template region (beyond the blend's reach): one digest per frame, equal
-            # across frames when it does not flicker
-            digests[str(f)] = blake3.blake3(np.ascontiguousarray(planes[:, ~supp]).tobytes()).hexdigest()
+            # across frames when it does not flicker (every k-th row and column, k = R / 1024)
+            k = max(1, R // 1024)
+            digests[str(f)] = blake3.blake3(np.ascontiguousarray(
+                planes[:, ::k, ::k][:, ~supp[::k, ::k]]).tobytes()).hexdigest()
             if f == qa:
                 qa_frame(res, tex, planes, a, supp, t, f, inputs.memo)
             res.file(f"textures/{f:06d}.exr", exr.result(), media_type="image/x-exr")
