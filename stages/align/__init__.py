@@ -22,8 +22,9 @@ mesh sequence; attrs add ``frame: "canonical"``, ``template``, ``scale``):
 
 Method (docs/align.md): stable-region weights from the template's expression blendshape
 deltas (vertices the expressions barely move); each of up to ``reference_frames`` frames
-fitted to the template's neutral, their per-vertex median the subject's reference (its
-shape, placed in the template's frame); then every frame fitted to that reference.  Each
+fitted to the template's neutral on them, their per-vertex median the subject's reference
+(its own shape), placed once in the template's frame by a robust fit of the whole head
+above the chin (``placement``); then every frame fitted to that reference.  Each
 fit is a weighted Umeyama (1991) similarity / rigid transform inside a Huber IRLS.
 
 Layout: this module holds the :class:`Config`, :data:`VERSION` and the stage declaration;
@@ -67,11 +68,19 @@ class Config:
                                     "transform moves < 1e-9 mm)")
     reference_frames: int = field_doc(120, "frames, evenly spread, whose template fits make "
                                            "the subject's reference (per-vertex median)")
+    placement: str = field_doc("head", "how the subject's reference is placed in the template's "
+                                       "frame, once: 'head' by a robust fit of the whole tracked "
+                                       "head above the chin, 'stable' as the stable-region fits "
+                                       "left it; on six simulated identities the placement is "
+                                       "off their true head frame by 0.1-2.8 deg ('head') or "
+                                       "0.5-4.8 deg ('stable'): their shapes are not the template's")
 
     def __post_init__(self) -> None:
         if not self.stable_sigma_mm > 0 or not self.huber_c > 0 or self.huber_min_mm < 0:
             raise ValueError(f"stable_sigma_mm and huber_c must be > 0 and huber_min_mm >= 0, got "
                              f"{self.stable_sigma_mm}, {self.huber_c}, {self.huber_min_mm}")
+        if self.placement not in ("head", "stable"):
+            raise ValueError(f"placement must be 'head' or 'stable', got {self.placement!r}")
         if self.iterations < 0 or self.reference_frames < 1:
             raise ValueError(f"iterations must be >= 0 and reference_frames >= 1, got "
                              f"{self.iterations}, {self.reference_frames}")

@@ -69,9 +69,10 @@ def report(res: Result, R: np.ndarray, t: np.ndarray, s: np.ndarray, residual: n
     fig.tight_layout()
     res.figure("residual", _png(fig), caption="stable-region RMS residual per frame (red: QA bound)")
     v = tpl.vertices
-    order = np.argsort(w, kind="stable")
     fig, ax = plt.subplots(1, 2, figsize=(8, 4.5))
-    for a, (i, j, name) in zip(ax, ((0, 1, "front"), (2, 1, "side"))):
+    # painter's order: the far side first, so the near surface covers it
+    for a, (i, j, depth, name) in zip(ax, ((0, 1, 2, "front"), (2, 1, 0, "side (subject's left)"))):
+        order = np.argsort(v[:, depth], kind="stable")
         sc = a.scatter(v[order, i], v[order, j], c=w[order], s=0.5, cmap="viridis", vmin=0, vmax=1)
         a.set_aspect("equal")
         a.set_title(name)

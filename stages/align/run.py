@@ -31,12 +31,19 @@ def check_topology(t: Template, ms: MeshSequence) -> None:
                          f"{t.faces.shape}: the meshes must be in the template's topology")
 
 
+def placement_weights(t: Template) -> np.ndarray:
+    """``(V,)``: the tracked surface above the chin landmark, uniformly: the whole head's
+    shape, for placing the subject's reference in the template's frame once."""
+    return (t.tracked_mask & (t.vertices[:, 1] >= t.vertices[t.landmarks68[8], 1])).astype(np.float64)
+
+
 def fit_sequence(frames, t_vertices: np.ndarray, w0: np.ndarray, cfg: Config, n_frames: int,
-                 log=lambda it: it) -> dict:
+                 log=lambda it: it, w_place: np.ndarray | None = None) -> dict:
     """The fits of a sequence (``frames(f) -> (V, 3)`` world mm): the reference from up to
-    ``cfg.reference_frames`` template fits, then every frame against it.  Returns ``s (F,)``,
-    ``R (F, 3, 3)``, ``t (F, 3)`` (world -> canonical), the reference ``(V, 3)`` and the
-    residual ``(F,)`` mm."""
+    ``cfg.reference_frames`` template fits on the stable weights ``w0`` (per-vertex median of
+    the placed frames), placed once by a fit on ``w_place`` when given, then every frame
+    against it on ``w0``.  Returns ``s (F,)``, ``R (F, 3, 3)``, ``t (F, 3)`` (world ->
+    canonical), the reference ``(V, 3)`` and the residual ``(F,)`` mm."""
     sel = np.flatnonzero(w0 > 0)
     w = w0[sel]
     T = t_vertices[sel].astype(np.float64)
@@ -49,6 +56,10 @@ def fit_sequence(frames, t_vertices: np.ndarray, w0: np.ndarray, cfg: Config, n_
         placed.append(s * X @ R.T + tt)
     reference = np.median(np.stack(placed), axis=0)
     del placed
+    if w_place is not None:  # the reference placed by the whole head's shape
+        ps = np.flatnonzero(w_place > 0)
+        s, R, tt, _ = robust_fit(reference[ps], t_vertices[ps].astype(np.float64), w_place[ps], **kw)
+        reference = s * reference @ R.T + tt
     ref = reference[sel]
     S = np.zeros(n_frames)
     Rs = np.zeros((n_frames, 3, 3))
@@ -80,7 +91,8 @@ def run(inputs, cfg: Config) -> Result:
         if not np.isfinite(ms.vertices(f)).all():
             raise InputError(f"meshes: frame {f} has non-finite vertex positions")
     fit = fit_sequence(ms.vertices, t.vertices, w0, cfg, F,
-                       log=lambda it: progress.track(it, f"align frames 0-{F - 1}"))
+                       log=lambda it: progress.track(it, f"align frames 0-{F - 1}"),
+                       w_place=placement_weights(t) if cfg.placement == "head" else None)
     res = Result(schema=mesh_sequence.SCHEMA)
     s, R, tt = fit["s"], fit["R"], fit["t"]
     chunk = ms.chunk_frames
