@@ -1,11 +1,12 @@
 """Align: every frame's mesh rigidly in the template's canonical frame; the head pose kept.
 
-Inputs: a ``mesh_sequence`` (from ``track`` once it is declared, else ``import_meshes``:
-faces, packed UVs, per-chunk vertices in world mm) in the template's topology, and the
-template package (raw ``template`` folder, docs/template-format.md; the bundled ICT
-template when the workspace names none).  Output (schema ``mesh_sequence`` v1, written
-through :mod:`capture_pipeline.schemas.mesh_sequence`, so downstream reads it like any
-mesh sequence; attrs add ``frame: "canonical"``, ``template``, ``scale``):
+Inputs: a ``mesh_sequence`` (``import_meshes`` when the subject has a meshes folder, else
+``track``'s, the texture stage's rule: faces, packed UVs, per-chunk vertices in world mm)
+in the template's topology, and the template package (raw ``template`` folder,
+docs/template-format.md; the bundled ICT template when the workspace names none).
+Output (schema ``mesh_sequence`` v1, written through
+:mod:`capture_pipeline.schemas.mesh_sequence`, so downstream reads it like any mesh
+sequence; attrs add ``frame: "canonical"``, ``template``, ``scale``):
 
 - ``faces.npy``, ``uvs.npy``, ``face_uvs.npy``: the input's topology;
 - ``vertices/<start:06d>.npy`` ``(n, V, 3)`` float32 mm: each frame in the canonical frame,
@@ -88,7 +89,7 @@ class Config:
 
 register(Stage(
     name="align", level="subject",
-    inputs=(Input("meshes", sources=("track", "import_meshes")), Raw("template", optional=True)),
+    inputs=(Input("meshes", sources=("import_meshes", "track")), Raw("template", optional=True)),
     config=Config, version=VERSION, run=run,
     doc="meshes rigidly aligned to the template's canonical frame; head pose and residuals kept",
     module=__name__))

@@ -102,7 +102,7 @@ class Config:
 
 register(Stage(
     name="blend", level="subject",
-    inputs=(Input("texture"), Input("meshes", sources=("track", "import_meshes")),
+    inputs=(Input("texture"), Input("meshes", sources=("import_meshes", "track")),
             Raw("template", optional=True)),
     config=Config, version=VERSION,
     chunked=Chunked(n_frames=n_frames, run_chunk=run_chunk, finalize=finalize,
