@@ -65,10 +65,11 @@ def delta_e(lab1: np.ndarray, lab2: np.ndarray) -> np.ndarray:
 
 
 def to_grid(img: np.ndarray, G: int) -> np.ndarray:
-    """Square ``(R, R[, C])`` float32 image area-averaged (or bilinearly enlarged) to ``G``."""
+    """Square ``(R, R[, C])`` float32 image area-averaged (or bilinearly enlarged) to ``G``;
+    always a new array (a copy when ``R == G``), so callers may write into it."""
     R = img.shape[0]
     if R == G:
-        return np.asarray(img, np.float32)
+        return np.array(img, np.float32)
     interp = cv2.INTER_AREA if G < R else cv2.INTER_LINEAR
     return cv2.resize(np.asarray(img, np.float32), (G, G), interpolation=interp)
 
