@@ -95,7 +95,7 @@ def tone(inputs, cfg: Config, t: Template) -> Tone:
     tone options (memoised by content), and the template albedo toned to it."""
     from capture_pipeline.engine.stage import config_to_dict
     from stages.blend import VERSION
-    from stages.blend.tone import delta_e, robust_stats
+    from stages.blend.tone import delta_e, lab_of, robust_stats
 
     view = inputs["texture"]
     opts = {k: v for k, v in config_to_dict(cfg).items()
@@ -111,21 +111,19 @@ def tone(inputs, cfg: Config, t: Template) -> Tone:
         G = min(cfg.tone_grid, read_texture(view, frames[0]).shape[0])
         idx = skin_texels(t, G, cfg)
         samples = []
-        for k in pick:
-            tex = read_texture(view, frames[k])
+        for i in pick:
+            tex = read_texture(view, frames[i])
             samples.append((to_grid(tex[:, :, :3], G), to_grid(tex[:, :, 3], G)))
         subj, used = subject_tone(samples, idx, cfg.tone_min_coverage)
         if subj["median"] is None:
             raise InputError(f"texture: no skin texel has coverage >= {cfg.tone_min_coverage} in frames "
-                             f"{[frames[k] for k in pick]}: the subject's tone cannot be estimated")
+                             f"{[frames[i] for i in pick]}: the subject's tone cannot be estimated")
         sel = idx[used]
-        from stages.blend.tone import lab_of
-
         tpl = robust_stats(lab_of(to_grid(albedo, G).reshape(-1, 3)[sel]))
-        toned, k = tone_albedo(albedo, tpl, subj, cfg)
+        toned, contrast = tone_albedo(albedo, tpl, subj, cfg)
         after = robust_stats(lab_of(to_grid(toned, G).reshape(-1, 3)[sel]))
-        doc = {"subject": subj, "template_before": tpl, "template_after": after, "contrast": k,
-               "frames": [frames[k] for k in pick], "grid": G, "n_skin_texels": int(len(sel)),
+        doc = {"subject": subj, "template_before": tpl, "template_after": after, "contrast": contrast,
+               "frames": [frames[i] for i in pick], "grid": G, "n_skin_texels": int(len(sel)),
                "de2000_before": float(delta_e(np.array(tpl["median"]), np.array(subj["median"]))),
                "de2000_after": float(delta_e(np.array(after["median"]), np.array(subj["median"])))}
         return json.dumps(doc, sort_keys=True).encode()
