@@ -60,7 +60,7 @@ def init(root: Path = typer.Argument(..., help="workspace folder to create"),
              "capture's OUT/gt/textures): the texture report adds error maps and PSNR/SSIM"),
          template: Optional[Path] = typer.Option(
              None, "--template", help="a template package for that subject (docs/template-format.md; "
-             "default: the bundled ICT template): blend and align read it"),
+             "default: the bundled ICT template): track, blend and align read it"),
          force: bool = typer.Option(False, help="overwrite an existing workspace.toml")):
     """Create a workspace (workspace.toml) and say what to run next."""
     from capture_pipeline.engine import workspace as wsmod
