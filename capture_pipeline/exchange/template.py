@@ -488,6 +488,26 @@ def default_template() -> Template:
     return read_template(DEFAULT_TEMPLATE)
 
 
+def template_from_raw(folder) -> Template:
+    """The template of a stage's raw ``template`` input (a ``RawFolder``: files by relative
+    name, bytes as the runner hashed them), or the bundled one when ``folder`` is None.
+    The package's files are written into a private temporary folder and read by
+    :func:`read_template`; an error line names the raw folder's location."""
+    import tempfile
+
+    if folder is None:
+        return default_template()
+    with tempfile.TemporaryDirectory(prefix="template-") as td:
+        for rel in folder.files():
+            if "/" in rel:  # a template package is one flat folder
+                continue
+            (Path(td) / rel).write_bytes(folder.read_bytes(rel))
+        try:
+            return read_template(td)
+        except InputError as e:
+            raise InputError(str(e).replace(str(Path(td)), str(folder.location))) from None
+
+
 # ---------------------------------------------------------------- command line
 
 def rebuild_ict(out: PathLike, albedo_png: PathLike | None = None) -> Path:

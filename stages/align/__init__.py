@@ -30,7 +30,7 @@ fit is a weighted Umeyama (1991) similarity / rigid transform inside a Huber IRL
 
 Layout: this module holds the :class:`Config`, :data:`VERSION` and the stage declaration;
 ``run.py`` the orchestration; ``fit.py`` the fits and the stable weights; ``qa.py`` the QA;
-``template_input.py`` the template input.
+the template input through :func:`capture_pipeline.exchange.template.template_from_raw`.
 """
 
 from __future__ import annotations

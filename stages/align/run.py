@@ -11,11 +11,11 @@ import numpy as np
 from capture_pipeline.engine import progress
 from capture_pipeline.engine.stage import Result
 from capture_pipeline.errors import InputError
+from capture_pipeline.exchange.template import template_from_raw as load_template
 from capture_pipeline.schemas import mesh_sequence
 from capture_pipeline.schemas.mesh_sequence import MeshSequence
 from capture_pipeline.schemas.template import Template
 from stages.align.fit import robust_fit, stable_weights
-from stages.align.template_input import load_template
 
 if TYPE_CHECKING:
     from stages.align import Config

@@ -27,7 +27,8 @@ region never flickers; Laplacian-pyramid blending across the alpha's edge (Burt 
 Layout: this module holds the :class:`Config`, :data:`VERSION` and the stage declaration;
 ``run.py`` the orchestration (chunks, the tone, finalize); ``tone.py`` the CIELAB tone;
 ``kernels.py`` the alpha, the pyramids and the compiled full-resolution passes; ``qa.py``
-the QA; ``template_input.py`` the template input.
+the QA; the template input through
+:func:`capture_pipeline.exchange.template.template_from_raw`.
 """
 
 from __future__ import annotations

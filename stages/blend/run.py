@@ -5,7 +5,6 @@ tone (once, through ``inputs.memo``), one chunk of frames (:func:`run_chunk`) an
 from __future__ import annotations
 
 import json
-import re
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -16,38 +15,17 @@ import numpy as np
 from capture_pipeline.engine import progress
 from capture_pipeline.engine.stage import Result
 from capture_pipeline.errors import InputError
+from capture_pipeline.exchange.template import template_from_raw as load_template
 from capture_pipeline.schemas.mesh_sequence import MeshSequence
 from capture_pipeline.schemas.template import Template
+from capture_pipeline.schemas.texture import read_texture, texture_frames
 from stages.blend.kernels import Blender, auto_levels, feathered_mask, log_template, reach
-from stages.blend.template_input import load_template
 from stages.blend.tone import skin_texels, subject_tone, to_grid, tone_albedo
 
 if TYPE_CHECKING:
     from stages.blend import Config
 
 SCHEMA = "blended_texture"
-_TEX = re.compile(r"^textures/(\d{6})\.exr$")
-
-
-def texture_frames(view) -> list[int]:
-    """The frames the texture artifact holds (``textures/<frame:06d>.exr``), in order."""
-    frames = sorted(int(m.group(1)) for m in map(_TEX.match, view.members()) if m)
-    if not frames:
-        raise InputError("texture: the artifact holds no textures/<frame:06d>.exr "
-                         "(was it run with write_exr = false?)")
-    return frames
-
-
-def read_texture(view, f: int) -> np.ndarray:
-    """Frame ``f``'s texture ``(R, R, 4)`` float32 (RGB linear, A = coverage)."""
-    from capture_pipeline.exchange.images import decode_exr
-
-    name = f"textures/{f:06d}.exr"
-    img = decode_exr(view.bytes(name), f"texture {name}")
-    if img.ndim != 3 or img.shape[2] != 4 or img.shape[0] != img.shape[1]:
-        raise InputError(f"texture {name}: shape {img.shape}, expected a square (R, R, 4) RGBA "
-                         "texture with A = coverage")
-    return img
 
 
 def check_layout(t: Template, ms: MeshSequence) -> None:

@@ -12,10 +12,8 @@ from __future__ import annotations
 import dataclasses
 import io
 import math
-import tempfile
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -65,21 +63,10 @@ def n_frames(inputs, cfg: Config) -> int:
 def load_template(inputs) -> Template:
     """The raw ``template`` folder read and validated (the bundled ICT head when unset), and
     checked for what tracking needs: blink deltas, landmarks, identity deltas."""
-    from capture_pipeline.exchange.template import default_template, read_template
+    from capture_pipeline.exchange.template import template_from_raw
 
     raw = inputs.get("template")
-    if raw is None:
-        tpl = default_template()
-    else:
-        with tempfile.TemporaryDirectory(prefix="track-template-") as tmp:
-            for rel in raw.files():
-                p = Path(tmp) / rel
-                p.parent.mkdir(parents=True, exist_ok=True)
-                p.write_bytes(raw.read_bytes(rel))
-            try:
-                tpl = read_template(tmp)
-            except InputError as e:
-                raise InputError(str(e).replace(tmp, raw.location)) from None
+    tpl = template_from_raw(raw)
     where = f"template {raw.location if raw is not None else tpl.name}"
     for name in blink_names():
         d = tpl.blink.get(name)

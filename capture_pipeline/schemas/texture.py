@@ -1,0 +1,40 @@
+"""The ``texture`` artifact as later stages read it (blend, export): per frame
+``textures/<frame:06d>.exr``, an ``(R, R, 4)`` linear half-float RGBA texture in the
+template's packed UV layout, A = coverage (0 unseen .. 1 fully trusted); frames named by
+capture frame number.  The texture stage's module docstring lists its other members."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from capture_pipeline.errors import InputError
+
+SCHEMA = "texture"
+_TEX = re.compile(r"^textures/(\d{6})\.exr$")
+
+
+def texture_member(frame: int) -> str:
+    return f"textures/{frame:06d}.exr"
+
+
+def texture_frames(view) -> list[int]:
+    """The frames the texture artifact holds (``textures/<frame:06d>.exr``), in order."""
+    frames = sorted(int(m.group(1)) for m in map(_TEX.match, view.members()) if m)
+    if not frames:
+        raise InputError("texture: the artifact holds no textures/<frame:06d>.exr "
+                         "(was it run with write_exr = false?)")
+    return frames
+
+
+def read_texture(view, frame: int) -> np.ndarray:
+    """Frame ``frame``'s texture ``(R, R, 4)`` float32 (RGB linear, A = coverage)."""
+    from capture_pipeline.exchange.images import decode_exr
+
+    name = texture_member(frame)
+    img = decode_exr(view.bytes(name), f"texture {name}")
+    if img.ndim != 3 or img.shape[2] != 4 or img.shape[0] != img.shape[1]:
+        raise InputError(f"texture {name}: shape {img.shape}, expected a square (R, R, 4) RGBA "
+                         "texture with A = coverage")
+    return img
