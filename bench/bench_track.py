@@ -18,6 +18,8 @@ least-squares fit of identity + 53 expressions + pose to the *true* mesh (bounde
 i.e. the best any blendshape-only fit could do; the issue asks the tracker to halve a real
 blendshape-only tracker's error, which is at least this.
 
+``second_subject``: :data:`SECOND` tracked the same way (no parameter tuned on it).
+
 Writes bench/results/track.json.
 """
 
@@ -81,62 +83,76 @@ def _blendshape_bound(template, G: np.ndarray, tracked: np.ndarray) -> np.ndarra
     return np.asarray(out)
 
 
-def main() -> None:
-    from capture_pipeline.exchange.template import default_template
-    from capture_pipeline.schemas.mesh_sequence import MeshSequence
-    from capture_pipeline.store import Store
-    from fixtures.assets import speech_wav
-    from fixtures.cache import cached_synth
+#: A second subject the tests never tuned on: other seed, identity, skin tone, 24 cameras at
+#: 1/8 scale (the demo's capture).
+SECOND = dict(frames=30, scale=0.125, cameras=24, seed=7, texture_size=1024)
 
-    root = cached_synth(**SYNTH, audio=speech_wav())
+
+def _measure(root: Path, store, ov: dict, tpl) -> tuple[dict, object]:
+    from capture_pipeline.schemas.mesh_sequence import MeshSequence
+
     gt = np.load(root / "gt" / "tracking.npz")
     tr = gt["tracked_mask"].astype(bool)
-    tpl = default_template()
     lips = tpl.region_mask("lips")[tr]
     lids = (tpl.region_mask("eyelid_L") | tpl.region_mask("eyelid_R"))[tr]
     G = gt["vertices"].astype(np.float64)
     true_blink = gt["blink"].astype(np.float64)
+    view, wall, phases = _track(root, store, ov)
+    ms = MeshSequence(view)
+    V = np.stack([ms.vertices(f) for f in range(ms.n_frames)]).astype(np.float64)
+    err = np.linalg.norm(V[:, tr] - G[:len(V), tr], axis=2)                 # (F, T)
+    motion = np.linalg.norm((V[:, tr] - V[:1, tr]) - (G[:len(V), tr] - G[:1, tr]), axis=2)
+    blink_frames = true_blink[:len(V)].max(axis=1) >= 0.3
+    out = dict(
+        frames=int(ms.n_frames), wall_s=round(wall, 1), phases_s={k: round(v, 2) for k, v in phases.items()},
+        s_per_frame=round(sum(v for k, v in phases.items() if k != "register") / max(1, ms.n_frames - 1), 2),
+        mean_mm=round(float(err.mean()), 3), p95_mm=round(float(np.percentile(err, 95)), 3),
+        lips_p95_mm=round(float(np.percentile(err[:, lips], 95)), 3),
+        eyelids_p95_mm=round(float(np.percentile(err[:, lids], 95)), 3),
+        motion_median_mm=round(float(np.median(motion[1:])), 3),
+        motion_p95_mm=round(float(np.percentile(motion[1:], 95)), 3),
+        blink_frames=int(blink_frames.sum()),
+        eyelids_blink_mean_mm=(round(float(err[blink_frames][:, lids].mean()), 3)
+                               if blink_frames.any() else None),
+        drift_last10_over_first10=round(float(err[-10:].mean() / err[:10].mean()), 3),
+        per_frame_mean_mm=[round(float(x), 3) for x in err.mean(axis=1)])
+    w = _series(view, "blink")
+    closure = {}
+    for e, eye in enumerate(("left", "right")):
+        tb = true_blink[:len(w), e]
+        r = float(np.corrcoef(w[:, e], tb)[0, 1]) if np.std(w[:, e]) > 0 and np.std(tb) > 0 else None
+        det = tb[w[:, e] >= 0.5]
+        closure[eye] = {"r": None if r is None else round(r, 3),
+                        "lowest_true_weight_detected": round(float(det.min()), 3) if len(det) else None}
+    out["closure_vs_truth"] = closure
+    return out, (G, tr)
+
+
+def main() -> None:
+    from capture_pipeline.engine.testing import run_stage
+    from capture_pipeline.exchange.template import default_template
+    from capture_pipeline.store import Store
+    from fixtures.assets import speech_wav
+    from fixtures.cache import cached_synth
+
+    tpl = default_template()
+    root = cached_synth(**SYNTH, audio=speech_wav())
+    second = cached_synth(**SECOND, audio=speech_wav())
     runs = {}
     with tempfile.TemporaryDirectory(prefix="bench-track-") as tmp:
         store = Store(str(Path(tmp) / "store"))
-        from capture_pipeline.engine.testing import run_stage
-
-        run_stage("ingest", {"capture": root / "capture"}, store)        # ingest outside the timings
+        for r in (root, second):
+            run_stage("ingest", {"capture": r / "capture"}, store)        # ingest outside the timings
         for name, ov in (("blink_init", {}), ("no_blink_init", {"blink_init": False})):
-            view, wall, phases = _track(root, store, ov)
-            ms = MeshSequence(view)
-            V = np.stack([ms.vertices(f) for f in range(ms.n_frames)]).astype(np.float64)
-            err = np.linalg.norm(V[:, tr] - G[:len(V), tr], axis=2)                 # (F, T)
-            motion = np.linalg.norm((V[:, tr] - V[:1, tr]) - (G[:len(V), tr] - G[:1, tr]), axis=2)
-            blink_frames = true_blink[:len(V)].max(axis=1) >= 0.3
-            runs[name] = dict(
-                frames=int(ms.n_frames), wall_s=round(wall, 1), phases_s={k: round(v, 2) for k, v in phases.items()},
-                s_per_frame=round(sum(v for k, v in phases.items() if k != "register") / max(1, ms.n_frames - 1), 2),
-                mean_mm=round(float(err.mean()), 3), p95_mm=round(float(np.percentile(err, 95)), 3),
-                lips_p95_mm=round(float(np.percentile(err[:, lips], 95)), 3),
-                eyelids_p95_mm=round(float(np.percentile(err[:, lids], 95)), 3),
-                motion_median_mm=round(float(np.median(motion[1:])), 3),
-                motion_p95_mm=round(float(np.percentile(motion[1:], 95)), 3),
-                blink_frames=int(blink_frames.sum()),
-                eyelids_blink_mean_mm=(round(float(err[blink_frames][:, lids].mean()), 3)
-                                       if blink_frames.any() else None),
-                drift_last10_over_first10=round(float(err[-10:].mean() / err[:10].mean()), 3),
-                per_frame_mean_mm=[round(float(x), 3) for x in err.mean(axis=1)])
-            if name == "blink_init":
-                w = _series(view, "blink")
-                closure = {}
-                for e, eye in enumerate(("left", "right")):
-                    r = float(np.corrcoef(w[:, e], true_blink[:len(w), e])[0, 1])
-                    det = true_blink[:len(w), e][w[:, e] >= 0.5]
-                    closure[eye] = {"r": round(r, 3), "lowest_true_weight_detected": round(float(det.min()), 3)
-                                    if len(det) else None}
-                runs[name]["closure_vs_truth"] = closure
+            runs[name], (G, tr) = _measure(root, store, ov, tpl)
+        runs["second_subject"], _ = _measure(second, store, {}, tpl)
         peak = peak_rss_mib()
     bound = _blendshape_bound(tpl, G, tr)
     a, b = runs["blink_init"], runs["no_blink_init"]
     write("track", {
         "input": {"capture": f"cached_synth({SYNTH})", "cameras": SYNTH["cameras"], "image": "1024x750",
-                  "frames": a["frames"], "tracked_vertices": int(tr.sum())},
+                  "frames": a["frames"], "tracked_vertices": int(tr.sum()),
+                  "second_subject": f"cached_synth({SECOND}) (512x375 views)"},
         "runs": runs,
         "peak_rss_mib": round(peak, 1),
         "blink_ablation_eyelid_ratio": (round(a["eyelids_blink_mean_mm"] / b["eyelids_blink_mean_mm"], 3)
