@@ -14,7 +14,10 @@ simulator's ``gt/tracking.npz``), read by the QA alone (error per frame, heat ma
    and the subject's reference appearance (:func:`stages.track.photometric.reference_appearance`)
    that every later frame is matched against (the drift control); the take's eye closure
    (:mod:`stages.track.blink`, FaceMesh eye aspect ratio in the frontal views, calibrated per
-   subject) measured once;
+   subject) measured once over the take, and per frame combined with the photometric
+   closure of the eye openings (:func:`stages.track.run.photometric_closure`: the open and
+   closed references are the patches of the first frames the landmarks call open / closed),
+   which stands alone where FaceMesh finds no eye;
 2. every later frame from the previous one: **blink initialisation** (the template's
    ``eyeBlink_L/R`` deltas, posed with the previous frame's head rotation, moved by the
    change of the closure weight), DIS optical flow elsewhere (:mod:`stages.track.flow`),
@@ -28,8 +31,9 @@ Output (schema ``mesh_sequence``, what ``import_meshes`` writes, so texture cons
 either): ``faces.npy``, ``uvs.npy`` (packed into [0, 1]^2), ``face_uvs.npy``,
 ``vertices/<start:06d>.npy`` (n, V, 3) float32 mm; and per chunk ``pose/<start>.npy``
 (n, 3, 4) float64 template-to-world ``[R | t]`` (mm) from a rigid fit of the stable
-regions, ``blink/<start>.npy`` (n, 2) the closure weights (left, right) the eyelids were
-set to, ``residual/<start>.npy`` (n, 2) photometric residual per unit visibility weight
+regions, ``blink/<start>.npy`` (n, 2) the eye closure measured per frame (left, right:
+the landmark weight and the photometric closure of the eye openings averaged; what the
+eyelids were set to with ``blink_init``), ``residual/<start>.npy`` (n, 2) photometric residual per unit visibility weight
 before and after the refinement, ``views/<start>.npy`` (n, C) float32 the share of the
 tracked vertices each camera (attrs ``cameras``) saw; ``state/<start>.npz`` what the next
 chunk starts from.  attrs: the mesh sequence's plus ``first_frame`` (capture frame of mesh

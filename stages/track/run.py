@@ -181,7 +181,8 @@ def measure_closure(frames: Frames, cams: list[RigCamera], R: np.ndarray, t: np.
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Eye closure weight ``(F, 2)`` of capture frames ``[a, b)`` (stages.track.blink: the
     frontal views' FaceMesh eye aspect ratio, normalised per camera, fused, calibrated on
-    the take's blinks), NaN frames filled from their neighbours; and the fused ratio."""
+    the take's blinks), NaN where no view found the eye; and the same with those frames
+    filled from their neighbours."""
 
     class _Seq:
         def __init__(self, cid):
@@ -198,11 +199,58 @@ def measure_closure(frames: Frames, cams: list[RigCamera], R: np.ndarray, t: np.
     vc = blink.closure_from_views({c.id: _Seq(c.id) for c in cams}, cmap, np.broadcast_to(R, (F, 3, 3)),
                                   np.broadcast_to(t, (F, 3)))
     wm = blink.calibrate_weight_map(vc.fused)
-    w = blink.closure_weight(vc.fused, wm)
+    raw = blink.closure_weight(vc.fused, wm)
+    w = raw.copy()
     for e in range(2):
         ok = np.isfinite(w[:, e])
         w[:, e] = np.interp(np.arange(F), np.flatnonzero(ok), w[ok, e]) if ok.any() else 0.0
-    return w, vc.fused
+    return raw, w
+
+
+#: Eye-opening sample points: eyeball vertices within this angle of the eyeball's forward
+#: axis (what tests/stages/track/test_blink.py measured the photometric closure with).
+EYE_CONE_DEG = 25.0
+#: Landmark weights below / above which a frame's eye patches become the open / closed
+#: photometric reference (blink.patch_references' defaults).
+OPEN_BELOW, CLOSED_ABOVE = 0.05, 0.9
+
+
+def eye_points(tpl: Template, rest: np.ndarray) -> np.ndarray:
+    """``(2, N, 3)`` head-frame points on each eye's opening (left, right), from ``rest (V,
+    3)`` (frame A's mesh in the head frame)."""
+    pts = []
+    for name in ("eyeball_L", "eyeball_R"):
+        v = rest[tpl.region_mask(name)]
+        d = v - v.mean(axis=0)
+        pts.append(v[d[:, 2] / np.maximum(np.linalg.norm(d, axis=1), 1e-12) > np.cos(np.radians(EYE_CONE_DEG))])
+    n = min(len(p) for p in pts)
+    return np.stack([p[:n] for p in pts])
+
+
+def photometric_closure(images: list[np.ndarray], cams: list[RigCamera], pose: np.ndarray, points: np.ndarray,
+                        st: State, landmark_raw: np.ndarray) -> np.ndarray:
+    """This frame's closure ``(2,)`` from the landmark weight (``landmark_raw``, NaN where no
+    view found the eye) and the photometric closure of the eye openings (``points`` posed
+    by ``pose``, the previous frame's head pose) against the open and closed references in
+    ``st`` (updated in place from the first frame the landmarks call open / closed): their
+    mean where both exist (blink.combine_closure), else whichever does (the fallback)."""
+    R, t = pose[:, :3], pose[:, 3]
+    P = points @ R.T + t                                                      # (2, N, 3)
+    angle, side = blink.view_angles(cams, R[None], t[None])
+    use = blink.select_views(angle, side)[0]                                  # (C, 2)
+    patches = np.full((len(cams), 2, P.shape[1], 3), np.nan, np.float32)
+    for c, cam in enumerate(cams):
+        for e in range(2):
+            if use[c, e]:
+                patches[c, e] = blink.eye_samples(images[c], cam, P[e])
+    for e in range(2):
+        lw = landmark_raw[e]
+        if np.isfinite(lw) and lw < OPEN_BELOW and not np.isfinite(st.open_ref[:, e]).any():
+            st.open_ref[:, e] = patches[:, e]
+        if np.isfinite(lw) and lw > CLOSED_ABOVE and not np.isfinite(st.closed_ref[:, e]).any():
+            st.closed_ref[:, e] = patches[:, e]
+    photo = blink.photometric_closure_from_patches(patches[None], st.open_ref, st.closed_ref)[0]
+    return blink.combine_closure(np.asarray(landmark_raw, np.float64)[None], photo[None])[0]
 
 
 # ---------------------------------------------------------------- state
@@ -212,14 +260,20 @@ def measure_closure(frames: Frames, cams: list[RigCamera], R: np.ndarray, t: np.
 class State:
     """What a chunk leaves the next: the last frame's mesh and closure, frame A's mesh (the
     reference appearance is sampled from it), the take's closure weights, the residuals so
-    far (the divergence test's median), the registration's head pose and rest shape."""
+    far (the divergence test's median), the registration's head pose and rest shape, the
+    photometric eye references."""
 
     last: np.ndarray          # (V, 3) float64
     last_frame: int
     reference: np.ndarray     # (V, 3) float64, frame A's mesh
-    closure: np.ndarray       # (F, 2) closure weight of frames A..B-1
+    closure: np.ndarray       # (F, 2) landmark closure weight of frames A..B-1, gaps filled
     residuals: np.ndarray     # (n,) final residual of every frame so far
     rest: np.ndarray          # (V, 3) frame A's mesh in the head frame (pose fits)
+    closure_raw: np.ndarray   # (F, 2) the same, NaN where no view found the eye
+    weight: np.ndarray        # (2,) the closure the last frame's eyelids were set to
+    eyes: np.ndarray          # (2, N, 3) head-frame points on the eye openings
+    open_ref: np.ndarray      # (C, 2, N, 3) photometric references, NaN until seen
+    closed_ref: np.ndarray
 
     def npz(self) -> bytes:
         buf = io.BytesIO()
@@ -230,7 +284,9 @@ class State:
     def load(view) -> State:
         (name,) = [m for m in view.members() if m.startswith("state/")]
         with np.load(io.BytesIO(view.bytes(name))) as d:
-            return State(d["last"], int(d["last_frame"]), d["reference"], d["closure"], d["residuals"], d["rest"])
+            kw = {f.name: d[f.name] for f in dataclasses.fields(State)}
+        kw["last_frame"] = int(kw["last_frame"])
+        return State(**kw)
 
 
 def head_pose(rest: np.ndarray, V: np.ndarray, stable: np.ndarray) -> np.ndarray:
@@ -281,14 +337,19 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
                                   SilhouetteConfig(iterations=cfg.silhouette_iterations))
             Rh, th, V0 = sil.R, sil.t, sil.vertices
         V0, _ = refine_reference(V0, lin, cams, tpl, weights, f, cfg)
-        closure, _ = measure_closure(imgs, cams, Rh, th, a, b)
+        raw, closure = measure_closure(imgs, cams, Rh, th, a, b)
         rest = (V0 - th) @ Rh
         ref_samples = ph.visibility_samples(V0, tpl.faces, tracked, cams, pc)
-        st = State(V0, f, V0, closure, np.zeros(0), rest)
+        eyes = eye_points(tpl, rest)
+        nan = np.full((len(cams), 2) + eyes.shape[1:], np.nan, np.float32)
+        st = State(V0, f, V0, closure, np.zeros(0), rest, raw, np.zeros(2), eyes, nan, nan.copy())
+        pose0 = head_pose(rest, V0, stable)
+        w0 = photometric_closure(lin, cams, pose0, eyes, st, raw[0])
+        st.weight = np.where(np.isfinite(w0), w0, closure[0])
         t_phase["register"] = time.perf_counter() - t0
         out_v.append(V0)
-        out_pose.append(head_pose(rest, V0, stable))
-        out_blink.append(closure[0])
+        out_pose.append(pose0)
+        out_blink.append(st.weight.copy())
         out_res.append([np.nan, np.nan])
         out_views.append(ref_samples.seen / max(1, int(tracked.sum())))
         todo = frames[1:]
@@ -307,11 +368,14 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         if cfg.flow_init:
             d = flow_displacements(prev, tpl.faces, tracked, cams, prev_imgs, cur, config=pc)
             start[tracked] += d
+        pose_prev = head_pose(st.rest, prev, stable)
+        w = photometric_closure(cur, cams, pose_prev, st.eyes, st, st.closure_raw[f - a])
+        w = np.where(np.isfinite(w), w, st.closure[f - a])
         if cfg.blink_init:
-            R = head_pose(st.rest, prev, stable)[:, :3]
-            dw = st.closure[f - a] - st.closure[f - 1 - a]
-            move = (dw[0] * deltas[0] + dw[1] * deltas[1]) @ R.T
+            dw = w - st.weight
+            move = (dw[0] * deltas[0] + dw[1] * deltas[1]) @ pose_prev[:, :3].T
             start[blink_zone] = prev[blink_zone] + move[blink_zone]
+        st.weight = w
         t1 = time.perf_counter()
         res = ph.refine(start, reference, cur, cams, tpl.faces, tracked, weights, f, config=pc, previous=prev,
                         previous_images=prev_imgs)
@@ -329,11 +393,11 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         prev = res.vertices
         out_v.append(prev)
         out_pose.append(head_pose(st.rest, prev, stable))
-        out_blink.append(st.closure[f - a] if cfg.blink_init else np.zeros(2))
+        out_blink.append(w)
         out_res.append([res.residual_start, res.residual_end])
         out_views.append(res.view_fraction)
     t_phase["io"] = imgs.seconds
-    st = State(prev, frames.stop - 1, st.reference, st.closure, np.asarray(residuals), st.rest)
+    st = dataclasses.replace(st, last=prev, last_frame=frames.stop - 1, residuals=np.asarray(residuals))
 
     res = Result(schema=mesh_sequence.SCHEMA)
     s = f"{frames.start - a:06d}"

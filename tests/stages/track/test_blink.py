@@ -383,3 +383,28 @@ def test_combined_closure_against_true_blinks(measured, photometric):
     filled = blink.combine_closure(dropped, photometric)
     assert np.isfinite(filled).all()
     _check_closure("filled", filled, measured["true"])
+
+
+@pytest.mark.slow
+def test_the_stages_frame_by_frame_closure(measured):
+    """What the track stage drives the eyelids with (stages.track.run.photometric_closure):
+    frame by frame, the landmark weight averaged with the photometric closure whose open
+    and closed references are the patches of the *first* frames the landmarks call open and
+    closed (causal, as the stage runs), here at the true head pose (the stage uses the
+    previous frame's): held to the combined measure's rules."""
+    from types import SimpleNamespace
+
+    from capture_pipeline.exchange.template import default_template
+    from stages.track import run
+
+    tr, cams, imgs = measured["tr"], measured["cams"], measured["imgs"]
+    ids = list(cams)
+    R, t = tr["head_R"].astype(np.float64), tr["head_t"].astype(np.float64)
+    rest = (tr["vertices"][0].astype(np.float64) - t[0]) @ R[0]
+    eyes = run.eye_points(default_template(), rest)
+    nan = np.full((len(ids), 2) + eyes.shape[1:], np.nan, np.float32)
+    st = SimpleNamespace(open_ref=nan, closed_ref=nan.copy())
+    out = np.stack([run.photometric_closure([imgs[c][f] for c in ids], [cams[c] for c in ids],
+                                            np.concatenate([R[f], t[f][:, None]], axis=1), eyes, st,
+                                            measured["weight"][f]) for f in range(len(R))])
+    _check_closure("stage", out, measured["true"])
