@@ -34,8 +34,8 @@ either): ``faces.npy``, ``uvs.npy`` (packed into [0, 1]^2), ``face_uvs.npy``,
 regions, ``blink/<start>.npy`` (n, 2) the eye closure measured per frame (left, right:
 the landmark weight and the photometric closure of the eye openings averaged; what the
 eyelids were set to with ``blink_init``), ``residual/<start>.npy`` (n, 2) photometric
-residual per unit visibility weight before and after the refinement, ``views/<start>.npy`` (n, C) float32 the share of the
-tracked vertices each camera (attrs ``cameras``) saw; ``state/<start>.npz`` what the next
+residual per unit visibility weight before and after the refinement, ``views/<start>.npy``
+(n, C) float32 the share of the tracked vertices each camera (attrs ``cameras``) saw; ``state/<start>.npz`` what the next
 chunk starts from.  attrs: the mesh sequence's plus ``first_frame`` (capture frame of mesh
 frame 0), ``cameras``, ``template``.  The tracker reads nothing of ``gt/``.
 """
