@@ -29,15 +29,15 @@ mesh, so a killed run resumes at the last finished chunk with the same bytes.
 
 Output (schema ``mesh_sequence``, what ``import_meshes`` writes, so texture consumes
 either): ``faces.npy``, ``uvs.npy`` (packed into [0, 1]^2), ``face_uvs.npy``,
-``vertices/<start:06d>.npy`` (n, V, 3) float32 mm; and per chunk ``pose/<start>.npy``
-(n, 3, 4) float64 template-to-world ``[R | t]`` (mm) from a rigid fit of the stable
-regions, ``blink/<start>.npy`` (n, 2) the eye closure measured per frame (left, right:
-the landmark weight and the photometric closure of the eye openings averaged; what the
-eyelids were set to with ``blink_init``), ``residual/<start>.npy`` (n, 2) photometric
-residual per unit visibility weight before and after the refinement, ``views/<start>.npy``
-(n, C) float32 the share of the tracked vertices each camera (attrs ``cameras``) saw; ``state/<start>.npz`` what the next
-chunk starts from.  attrs: the mesh sequence's plus ``first_frame`` (capture frame of mesh
-frame 0), ``cameras``, ``template``.  The tracker reads nothing of ``gt/``.
+``vertices/<start:06d>.npy`` (n, V, 3) float32 mm; and per chunk ``pose/<start>.npy`` (n, 3,
+4) float64 template-to-world ``[R | t]`` (mm) from a rigid fit of the stable regions,
+``blink/<start>.npy`` (n, 2) the eye closure measured per frame (left, right: the landmark
+weight and the photometric closure of the eye openings averaged; what the eyelids were set
+to with ``blink_init``), ``residual/<start>.npy`` (n, 2) photometric residual per unit
+visibility weight before and after the refinement, ``views/<start>.npy`` (n, C) float32 the
+share of the tracked vertices each camera (attrs ``cameras``) saw; ``state/<start>.npz``
+what the next chunk starts from. attrs: the mesh sequence's plus ``first_frame`` (capture
+frame of mesh frame 0), ``cameras``, ``template``. The tracker reads nothing of ``gt/``.
 """
 
 from __future__ import annotations
