@@ -60,9 +60,12 @@ def frame_range(inputs, cfg: Config) -> tuple[int, int]:
     if not cfg.frames:
         return first, first + n_mesh
     a, b = (int(v) for v in cfg.frames)
-    if a < first or b > first + n_mesh:
-        raise ConfigError(f"texture.frames: [{a}, {b}) is outside the mesh sequence's frames "
-                          f"{first}..{first + n_mesh - 1} (B is exclusive, at most {first + n_mesh})")
+    if b > first + n_mesh:
+        raise ConfigError(f"texture.frames: [{a}, {b}) reaches past the last frame: the mesh sequence has "
+                          f"frames {first}..{first + n_mesh - 1} (B is exclusive, at most {first + n_mesh})")
+    if a < first:
+        raise ConfigError(f"texture.frames: [{a}, {b}) starts before the mesh sequence's first frame {first} "
+                          f"(a track run on frames {first}..{first + n_mesh - 1})")
     return a, b
 
 

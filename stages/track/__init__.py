@@ -44,7 +44,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from capture_pipeline.engine.registry import register
+from capture_pipeline.engine import registry
 from capture_pipeline.engine.stage import Chunked, Input, Raw, Stage, field_doc
 from capture_pipeline.errors import StageError
 from capture_pipeline.thresholds import CHUNK_FRAMES, TRACK_DIVERGENCE_MIN_FRAMES, TRACK_DIVERGENCE_RATIO
@@ -108,7 +108,8 @@ class Config:
 
 from stages.track.run import finalize, n_frames, run_chunk  # noqa: E402  (run imports Config's module)
 
-register(Stage(
+# the package has a ``register`` module (frame-A registration): the registry is named in full
+registry.register(Stage(
     name="track", level="subject",
     inputs=(Input("ingest"), Input("rig", sources=("calibrate", "import_rig")), Raw("template", optional=True),
             Raw("gt_tracking", optional=True)),
