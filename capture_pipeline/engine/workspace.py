@@ -14,7 +14,7 @@ A workspace is a folder holding ``workspace.toml``::
     [subjects.<subject_id>]
     capture = "path"         # subject capture folder
     rig = "<rig_id>"
-    meshes = "path"          # external per-frame mesh sequence (until tracking runs)
+    meshes = "path"          # external per-frame meshes: textured from these (absent: tracked)
     registration = "path"    # first-frame registered mesh
     template = "path"        # template package folder (docs/template-format.md)
     gt_textures = "path"     # synthetic captures: true textures (texture QA only)
