@@ -11,7 +11,8 @@ consensus and the take's closure measure; ``flow``, ``optimise``, ``io``: per fr
 Accuracy over the template's tracked vertices, per frame: absolute error (mean, 95th
 percentile, lips' and eyelids' 95th percentiles), motion error (the displacement from frame
 0 against the true one); blink frames (a true blink weight >= 0.3): the eyelids' mean error
-with and without the initialisation; the closure measure against the true weights
+and mean motion error with and without the initialisation (their ratios: the ablation; the
+motion error leaves out frame A's static error, which neither run changes); the closure measure against the true weights
 (correlation per eye, the lowest true weight detected as >= 0.5); drift: the mean absolute
 error of the last ten frames over the first ten.  ``blendshape_only_bound``: per frame the
 least-squares fit of identity + 53 expressions + pose to the *true* mesh (bounded weights),
@@ -114,6 +115,8 @@ def _measure(root: Path, store, ov: dict, tpl) -> tuple[dict, object]:
         blink_frames=int(blink_frames.sum()),
         eyelids_blink_mean_mm=(round(float(err[blink_frames][:, lids].mean()), 3)
                                if blink_frames.any() else None),
+        eyelids_blink_motion_mean_mm=(round(float(motion[blink_frames][:, lids].mean()), 3)
+                                      if blink_frames.any() else None),
         drift_last10_over_first10=round(float(err[-10:].mean() / err[:10].mean()), 3),
         per_frame_mean_mm=[round(float(x), 3) for x in err.mean(axis=1)])
     w = _series(view, "blink")
@@ -157,6 +160,9 @@ def main() -> None:
         "peak_rss_mib": round(peak, 1),
         "blink_ablation_eyelid_ratio": (round(a["eyelids_blink_mean_mm"] / b["eyelids_blink_mean_mm"], 3)
                                         if a["eyelids_blink_mean_mm"] and b["eyelids_blink_mean_mm"] else None),
+        "blink_ablation_eyelid_motion_ratio": (
+            round(a["eyelids_blink_motion_mean_mm"] / b["eyelids_blink_motion_mean_mm"], 3)
+            if a["eyelids_blink_motion_mean_mm"] and b["eyelids_blink_motion_mean_mm"] else None),
         "blendshape_only_bound_mean_mm": round(float(bound.mean()), 3),
         "issue_bounds": {"mean_mm": 0.3, "p95_mm": 1.0, "s_per_frame": 10.0, "blink_ablation_ratio": 0.5,
                          "drift_ratio": 1.2},
