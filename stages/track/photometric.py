@@ -729,8 +729,8 @@ class RefineResult:
 def refine(start: np.ndarray, reference: Reference, images: Sequence[np.ndarray], cameras: Sequence,
            faces: np.ndarray, tracked: np.ndarray, weights: tuple[np.ndarray, np.ndarray] | None = None,
            frame: int = 0, config: PhotometricConfig = PhotometricConfig(), callback=None,
-           previous: np.ndarray | None = None, previous_images: Sequence[np.ndarray] | None = None
-           ) -> RefineResult:
+           previous: np.ndarray | None = None, previous_images: Sequence[np.ndarray] | None = None,
+           anchor: np.ndarray | None = None) -> RefineResult:
     """Refine the tracked vertices of frame ``frame`` from ``start (V, 3)`` (the previous
     frame's mesh) against ``reference`` in ``images`` (module docstring).  ``weights``:
     :func:`region_weights` ``(p, r)``; all ones when None.  ``previous (V, 3)``: the
@@ -742,7 +742,9 @@ def refine(start: np.ndarray, reference: Reference, images: Sequence[np.ndarray]
     squared residuals to both, summed: frame 0 anchors against drift, the previous frame's
     appearance, nearer in pose and expression, removes most of the reference's bias).
     ``callback(level, iteration, energy, X (T, 3))`` after each step (iteration 0: the
-    rigid steps; QA, tests)."""
+    rigid steps; QA, tests).  ``anchor (V, 3)``: the mesh the regularisers hold the motion
+    against instead of ``previous`` (the track stage passes the previous mesh with the
+    blink-initialised eyelids, so the rigidity does not pull the lids back)."""
     _check_inputs(images, cameras, frame)
     if previous_images is not None:
         _check_inputs(previous_images, cameras, frame - 1)
@@ -750,7 +752,8 @@ def refine(start: np.ndarray, reference: Reference, images: Sequence[np.ndarray]
     full = np.asarray(start, np.float64).copy()
     T = int(tracked.sum())
     pw, rw = weights if weights is not None else (np.ones(T), np.ones(T))
-    reg = Regulariser.build(full if previous is None else previous, faces, tracked, rw, config)
+    base = anchor if anchor is not None else (full if previous is None else previous)
+    reg = Regulariser.build(base, faces, tracked, rw, config)
     X = full[tracked].copy()
     history = []
     it = 0
@@ -764,7 +767,7 @@ def refine(start: np.ndarray, reference: Reference, images: Sequence[np.ndarray]
         target = reference.per_sample(level, samples)
         if previous_images is not None and config.temporal_weight > 0:
             pstack, psizes = image_stack(previous_images, level)
-            prev_t = reg.prev if previous is not None else np.asarray(start, np.float64)[tracked]
+            prev_t = np.asarray(start if previous is None else previous, np.float64)[tracked]
             a_prev = _sample_stack(pstack, psizes, cameras, prev_t, samples, level)
             ok = a_prev.any(axis=1)[:, None]
             b = config.temporal_weight

@@ -371,14 +371,19 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         pose_prev = head_pose(st.rest, prev, stable)
         w = photometric_closure(cur, cams, pose_prev, st.eyes, st, st.closure_raw[f - a])
         w = np.where(np.isfinite(w), w, st.closure[f - a])
+        anchor = prev
         if cfg.blink_init:
             dw = w - st.weight
             move = (dw[0] * deltas[0] + dw[1] * deltas[1]) @ pose_prev[:, :3].T
             start[blink_zone] = prev[blink_zone] + move[blink_zone]
+            # the regularisers hold the motion against the blink-initialised lids, not the
+            # previous frame's (which pulled them back: ablation ratio 1.00 on the lids' motion)
+            anchor = prev.copy()
+            anchor[blink_zone] += move[blink_zone]
         st.weight = w
         t1 = time.perf_counter()
         res = ph.refine(start, reference, cur, cams, tpl.faces, tracked, weights, f, config=pc, previous=prev,
-                        previous_images=prev_imgs)
+                        previous_images=prev_imgs, anchor=anchor)
         t2 = time.perf_counter()
         t_phase["flow"] += t1 - t0
         t_phase["optimise"] += t2 - t1
