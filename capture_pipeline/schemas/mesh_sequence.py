@@ -4,10 +4,12 @@ the vertices of every frame.
 Members: ``faces.npy (F, 3)`` int32 vertex indices; ``uvs.npy (T, 2)`` float32 packed
 into [0, 1]^2 (:func:`capture_pipeline.geometry.uv.pack_udim`); ``face_uvs.npy (F, 3)``
 int32 indices into the UVs; ``vertices/<start:06d>.npy (n, V, 3)`` float32 mm, one per
-chunk of ``chunk_frames`` frames.  Attrs: ``n_frames``, ``n_vertices``, ``chunk_frames``
-(and whatever the producer adds, e.g. ``import_meshes``' ``udim_tiles``).
+chunk of ``chunk_frames`` frames.  Attrs: ``n_frames``, ``n_vertices``, ``chunk_frames``,
+``first_frame`` (the capture frame of sequence frame 0: a ``track`` run on frames A..B
+starts at A; 0 when absent) and whatever the producer adds, e.g. ``import_meshes``'
+``udim_tiles``.
 
-Written by ``import_meshes`` (and the coming ``track``) through :func:`write_vertices`
+Written by ``import_meshes``, ``track`` and ``align`` through :func:`write_vertices`
 (per chunk) and :func:`write_topology` (in finalize); read by :class:`MeshSequence`.
 :func:`validate_topology` and :func:`validate_vertices` are the one check of both sides
 (an InputError naming the ``meshes`` input).
@@ -58,25 +60,28 @@ def write_vertices(res, start: int, vertices: np.ndarray) -> None:
 
 
 def write_topology(res, faces: np.ndarray, uvs: np.ndarray, face_uvs: np.ndarray, n_frames: int,
-                   n_vertices: int, chunk_frames: int = CHUNK_FRAMES, **attrs) -> None:
+                   n_vertices: int, chunk_frames: int = CHUNK_FRAMES, first_frame: int = 0, **attrs) -> None:
     """The sequence's own members (faces, packed UVs, UV faces) and attrs; ``attrs`` adds
     the producer's own.  Checked with :func:`validate_topology` first."""
     validate_topology(faces, uvs, face_uvs, n_vertices)
     res.array("faces.npy", faces.astype(np.int32))
     res.array("uvs.npy", uvs.astype(np.float32), units="packed UV [0,1]^2")
     res.array("face_uvs.npy", face_uvs.astype(np.int32))
-    res.attrs = {"n_frames": n_frames, "n_vertices": n_vertices, "chunk_frames": chunk_frames, **attrs}
+    res.attrs = {"n_frames": n_frames, "n_vertices": n_vertices, "chunk_frames": chunk_frames,
+                 "first_frame": int(first_frame), **attrs}
 
 
 class MeshSequence:
     """Read access to a ``mesh_sequence`` artifact (faces, packed UVs, chunked vertices);
-    ``vertices(frame)`` keeps the last chunk read."""
+    ``vertices(frame)`` by sequence frame, ``vertices_at(frame)`` by capture frame
+    (``first_frame`` + sequence frame); the last chunk read is kept."""
 
     def __init__(self, view):
         self.view = view
         a = view.attrs
         self.n_frames = int(a["n_frames"])
         self.chunk_frames = int(a.get("chunk_frames", CHUNK_FRAMES))
+        self.first_frame = int(a.get("first_frame", 0))
         self.faces = view.array("faces.npy").astype(np.int64)
         self.uvs = view.array("uvs.npy").astype(np.float32)
         self.face_uvs = view.array("face_uvs.npy").astype(np.int64)
@@ -94,3 +99,10 @@ class MeshSequence:
             validate_vertices(v, start, self.n_vertices)
             self._cache = (start, v)
         return self._cache[1][frame - start]
+
+    def vertices_at(self, frame: int) -> np.ndarray:
+        """``(V, 3)`` float32 mm of capture frame ``frame``."""
+        if not self.first_frame <= frame < self.first_frame + self.n_frames:
+            raise InputError(f"meshes: capture frame {frame} outside the sequence's frames "
+                             f"{self.first_frame}..{self.first_frame + self.n_frames - 1}")
+        return self.vertices(frame - self.first_frame)

@@ -101,7 +101,8 @@ def run(inputs, cfg: Config) -> Result:
         out = np.stack([((ms.vertices(f).astype(np.float64) @ R[f].T) * s[f] + tt[f]) for f in range(start, stop)])
         mesh_sequence.write_vertices(res, start, out)
     mesh_sequence.write_topology(res, ms.faces, ms.uvs, ms.face_uvs, n_frames=F, n_vertices=ms.n_vertices,
-                                 chunk_frames=chunk or CHUNK_FRAMES, frame="canonical", template=t.name,
+                                 chunk_frames=chunk or CHUNK_FRAMES, first_frame=ms.first_frame,
+                                 frame="canonical", template=t.name,
                                  scale=bool(cfg.scale))
     # the head pose: world = s_h R_h canonical + t_h, the inverse of the fit
     Rh = np.transpose(R, (0, 2, 1))

@@ -23,7 +23,7 @@ from capture_pipeline.engine.stage import Chunked, Raw, Stage, field_doc
 from capture_pipeline.thresholds import CHUNK_FRAMES
 from stages.import_meshes.run import finalize, n_frames, run_chunk
 
-VERSION = "1"
+VERSION = "2"
 
 
 @dataclass(frozen=True)

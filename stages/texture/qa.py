@@ -65,7 +65,7 @@ def qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
 
     R = tm.resolution
     sr = seam_ratio(planes[:3], ms.faces, ms.face_uvs, ms.uvs, owner=tm,
-                    vertices=ms.vertices(f), weight=planes[3], channels_first=True)
+                    vertices=ms.vertices_at(f), weight=planes[3], channels_first=True)
     # every row up to 1K, above that an estimate from every (R / 1024)-th row and the
     # row below it (8 M texel pairs at 8K)
     stride = max(1, R // 1024)

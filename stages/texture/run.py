@@ -52,8 +52,8 @@ def frame_range(inputs, cfg: Config) -> tuple[int, int]:
     sequence and the capture, or all of the mesh sequence's frames."""
     from capture_pipeline.schemas.capture import FrameReader
 
-    n_mesh = int(inputs["meshes"].attrs["n_frames"])
-    first = int(inputs["meshes"].attrs.get("first_frame", 0))
+    ms = MeshSequence(inputs["meshes"])
+    n_mesh, first = ms.n_frames, ms.first_frame
     n_cap = FrameReader(inputs["ingest"]).n_frames
     if first + n_mesh > n_cap:
         raise InputError(f"meshes: frames {first}..{first + n_mesh - 1} but the capture has only {n_cap}")
@@ -67,20 +67,6 @@ def frame_range(inputs, cfg: Config) -> tuple[int, int]:
         raise ConfigError(f"texture.frames: [{a}, {b}) starts before the mesh sequence's first frame {first} "
                           f"(a track run on frames {first}..{first + n_mesh - 1})")
     return a, b
-
-
-class CaptureFrames:
-    """A mesh sequence addressed by capture frame: its frame 0 is capture frame
-    ``first_frame`` (attrs; a track run on ``--frames A:B`` starts at A)."""
-
-    def __init__(self, view):
-        self._ms = MeshSequence(view)
-        self.first = int(view.attrs.get("first_frame", 0))
-        self.faces, self.uvs, self.face_uvs = self._ms.faces, self._ms.uvs, self._ms.face_uvs
-        self.n_vertices, self.n_frames = self._ms.n_vertices, self._ms.n_frames
-
-    def vertices(self, frame: int) -> np.ndarray:
-        return self._ms.vertices(frame - self.first)
 
 
 def n_frames(inputs, cfg: Config) -> int:
@@ -99,7 +85,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     frames = range(a + chunk.start, a + chunk.stop)
     reader = FrameReader(inputs["ingest"])
     cams = cameras(inputs, cfg, reader)
-    ms = CaptureFrames(inputs["meshes"])
+    ms = MeshSequence(inputs["meshes"])
     res = Result(schema="texture")
     S = min(cfg.stats_size, cfg.resolution)
     stats, doms = [], []
@@ -114,7 +100,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         # one channel order for the frame stack: OpenCV's when any file decodes that way
         bgr = any(reader.decodes_bgr(c.id, f) for c in avail)
         read = lambda cid, out=None: reader.read_raw(cid, f, bgr, out)  # noqa: E731
-        return frame_views(ms.vertices(f), avail, read, cfg, reader.decode_table, bgr=bgr,
+        return frame_views(ms.vertices_at(f), avail, read, cfg, reader.decode_table, bgr=bgr,
                            read_into=True)
 
     # the first frame's images decode while the texel maps, the layout and the kernels load
@@ -135,7 +121,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             views = pending if pending is not None else start(f)
             pending = None
             avail = views.cams
-            ft = texture_frame(FrameMesh(ms.vertices(f), ms.faces, ms.uvs, ms.face_uvs), views, cfg,
+            ft = texture_frame(FrameMesh(ms.vertices_at(f), ms.faces, ms.uvs, ms.face_uvs), views, cfg,
                                memo)
             t0 = time.perf_counter()
             exr = encoder.submit(encode_exr, ft.planes) if cfg.write_exr else None
@@ -184,7 +170,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
 def finalize(inputs, cfg: Config, chunks: list) -> Result:
     """The texture artifact's own members: the shared texel map's reference and the QA
     report, from the chunks' members."""
-    ms = CaptureFrames(inputs["meshes"])
+    ms = MeshSequence(inputs["meshes"])
     res = Result(schema="texture")
     first, last = frame_range(inputs, cfg)
     qa = min(max(cfg.qa_frame, first), last - 1)

@@ -32,7 +32,8 @@ def _quad():
 
 def test_round_trip():
     """Vertices of 5 frames in chunks of 2 and the topology come back as written (float32
-    mm, int64 indices), with the producer's own attrs kept."""
+    mm, int64 indices), with the producer's own attrs kept; a sequence starting at capture
+    frame 7 is addressed by capture frame through ``vertices_at``."""
     faces, uvs, fu = _quad()
     rng = np.random.default_rng(0)
     verts = rng.normal(0, 10, (5, 4, 3))
@@ -42,16 +43,20 @@ def test_round_trip():
         write_vertices(r, start, verts[start:start + 2])
         chunks.append(r)
     top = Result(schema="mesh_sequence")
-    write_topology(top, faces, uvs, fu, n_frames=5, n_vertices=4, chunk_frames=2, udim_tiles=[1, 1])
-    assert top.attrs == {"n_frames": 5, "n_vertices": 4, "chunk_frames": 2, "udim_tiles": [1, 1]}
+    write_topology(top, faces, uvs, fu, n_frames=5, n_vertices=4, chunk_frames=2, first_frame=7, udim_tiles=[1, 1])
+    assert top.attrs == {"n_frames": 5, "n_vertices": 4, "chunk_frames": 2, "first_frame": 7, "udim_tiles": [1, 1]}
     assert sorted(top._members) == ["face_uvs.npy", "faces.npy", "uvs.npy"]
     ms = MeshSequence(_View(*chunks, top))
     assert ms.faces.dtype == np.int64 and np.array_equal(ms.faces, faces)
     assert np.array_equal(ms.uvs, uvs) and np.array_equal(ms.face_uvs, fu)
     for f in range(5):
         assert np.array_equal(ms.vertices(f), verts[f].astype(np.float32))
+        assert np.array_equal(ms.vertices_at(7 + f), verts[f].astype(np.float32))   # by capture frame
+    assert ms.first_frame == 7
     with pytest.raises(InputError, match=r"meshes: frame 5 outside 0..4"):
         ms.vertices(5)
+    with pytest.raises(InputError, match=r"meshes: capture frame 6 outside the sequence's frames 7..11"):
+        ms.vertices_at(6)
 
 
 def test_bad_topology_is_refused_on_both_sides():

@@ -69,8 +69,9 @@ def _sequence(seed: int = 3):
 class _Meshes:
     """A ``mesh_sequence`` artifact view over arrays (what import_meshes would store)."""
 
-    def __init__(self, head, vertices: np.ndarray, chunk: int = 60):
-        self.attrs = {"n_frames": len(vertices), "n_vertices": head.n_vertices, "chunk_frames": chunk}
+    def __init__(self, head, vertices: np.ndarray, chunk: int = 60, first_frame: int = 0):
+        self.attrs = {"n_frames": len(vertices), "n_vertices": head.n_vertices, "chunk_frames": chunk,
+                      "first_frame": first_frame}
         self._a = {"faces.npy": head.faces, "uvs.npy": head.uvs, "face_uvs.npy": head.face_uvs}
         for s in range(0, len(vertices), chunk):
             self._a[f"vertices/{s:06d}.npy"] = vertices[s:s + chunk]
@@ -99,7 +100,8 @@ def gt():
     from stages.align.run import run
 
     head, perf, canon, world, jaw = _sequence()
-    ins = Inputs({"meshes": _Meshes(head, world), "template": None})
+    # a sequence that starts at capture frame 5 (a track run on --frames 5:...)
+    ins = Inputs({"meshes": _Meshes(head, world, first_frame=5), "template": None})
     return head, perf, canon, world, jaw, _Result(run(ins, Config()))
 
 
@@ -162,12 +164,13 @@ def test_pose_error_magnitude_uncorrelated_with_jaw(gt):
 def test_aligned_meshes_against_ground_truth_canonical(gt):
     """The aligned meshes against the truth's head-frame meshes (placed by ``C``): mean
     vertex error over the tracked surface <= the input's own error (0: ground truth) +
-    0.05 mm, every frame; the topology and frame count are the input's."""
+    0.05 mm, every frame; the topology, frame count and first capture frame are the input's."""
     head, perf, canon, _, _, out = gt
     from capture_pipeline.schemas.mesh_sequence import MeshSequence
 
     ms = MeshSequence(out)
     assert ms.n_frames == F and np.array_equal(ms.faces, head.faces.astype(np.int64))
+    assert ms.first_frame == 5
     _, _, C, Ct = _pose_errors(perf, out)
     m = head.tracked_mask
     err = np.array([np.linalg.norm(ms.vertices(f)[m] - (C.apply(canon[f][m]) + Ct), axis=1).mean()
