@@ -34,12 +34,10 @@ from pathlib import Path
 import numpy as np
 
 from bench.common import peak_rss_mib, write
+from stages.track.qa import series
 
 SYNTH = dict(frames=60, scale=0.25, cameras=12, seed=100, texture_size=512, session=False, blink_interval_s=0.35)
 
-
-def _series(view, prefix: str) -> np.ndarray:
-    return np.concatenate([np.asarray(view.array(m)) for m in sorted(view.members()) if m.startswith(prefix + "/")])
 
 
 def _track(root: Path, store, overrides: dict) -> tuple:
@@ -119,7 +117,7 @@ def _measure(root: Path, store, ov: dict, tpl) -> tuple[dict, object]:
                                       if blink_frames.any() else None),
         drift_last10_over_first10=round(float(err[-10:].mean() / err[:10].mean()), 3),
         per_frame_mean_mm=[round(float(x), 3) for x in err.mean(axis=1)])
-    w = _series(view, "blink")
+    w = series([view], "blink")
     closure = {}
     for e, eye in enumerate(("left", "right")):
         tb = true_blink[:len(w), e]

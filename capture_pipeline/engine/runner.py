@@ -315,7 +315,7 @@ class Runner:
                     raise
                 size = int(getattr(cfg, "chunk_frames", 0) or st.chunked.chunk_frames)
                 ranges = list(iter_chunks(nf, size))
-                carry = bool(getattr(st.chunked, "carry", False))
+                carry = st.chunked.carry
                 running[n] = _Running(n, key, params, ins, time.time(), len(ranges), forced,
                                       [None] * len(ranges), cfg, inputs, ranges, carry)
                 for ci in range(1 if carry and ranges else len(ranges)):

@@ -16,14 +16,15 @@ from capture_pipeline.geometry.camera import project32
 from capture_pipeline.imaging.colour import to_srgb8
 from capture_pipeline.report.figures import plt, png
 from capture_pipeline.schemas.mesh_sequence import vertices_member
+from stages.track.run import BLINK_DELTA_MM, State, blink_deltas
 
 
-def _series(chunks: list, prefix: str) -> np.ndarray:
-    out = []
-    for c in chunks:
-        (name,) = [m for m in c.members() if m.startswith(prefix + "/")]
-        out.append(np.asarray(c.array(name)))
-    return np.concatenate(out)
+def series(views: list, prefix: str) -> np.ndarray:
+    """A per-frame member (``pose``, ``blink``, ``residual``, ``views``) over the whole
+    sequence: the ``<prefix>/<start>.npy`` members of ``views`` (the chunks in frame order,
+    or the merged artifact alone) concatenated in frame order."""
+    return np.concatenate([np.asarray(v.array(m)) for v in views for m in sorted(v.members())
+                           if m.startswith(prefix + "/")])
 
 
 def eyelid_closure(vertices: np.ndarray, pose: np.ndarray, rest: np.ndarray, deltas: list[np.ndarray]
@@ -36,7 +37,7 @@ def eyelid_closure(vertices: np.ndarray, pose: np.ndarray, rest: np.ndarray, del
     d = head - rest[None]
     out = np.zeros((len(vertices), 2))
     for e, D in enumerate(deltas):
-        z = np.linalg.norm(D, axis=1) > 0.05
+        z = np.linalg.norm(D, axis=1) > BLINK_DELTA_MM
         out[:, e] = np.einsum("fvi,vi->f", d[:, z], D[z]) / max(float(np.sum(D[z] * D[z])), 1e-12)
     return out
 
@@ -53,19 +54,19 @@ def _wireframe(img: np.ndarray, cam, V: np.ndarray, edges: np.ndarray) -> np.nda
     return out
 
 
-def report(res, inputs, cfg, chunks: list, cams, tpl, a: int, b: int) -> None:
-    from capture_pipeline.schemas.capture import FrameReader
-    from stages.track.run import BLINK_DELTA_MM, Frames, State, blink_names
+def report(res, inputs, cfg, chunks: list, imgs, tpl, a: int, b: int) -> None:
+    """Metrics, tables and figures of frames ``[a, b)`` from the ``chunks``; ``imgs`` the
+    working views (:class:`stages.track.run.Frames`) the wireframes are drawn over."""
 
     F = b - a
-    residual = _series(chunks, "residual")
-    blink = _series(chunks, "blink")
-    pose = _series(chunks, "pose")
-    views = _series(chunks, "views")
+    residual = series(chunks, "residual")
+    blink = series(chunks, "blink")
+    pose = series(chunks, "pose")
+    views = series(chunks, "views")
     verts = np.concatenate([np.asarray(c.array(vertices_member(int(c.manifest["provenance"]["chunk"][0]))))
                             for c in chunks]).astype(np.float64)
     state = State.load(chunks[-1])
-    deltas = [np.asarray(tpl.blink[n], np.float64) for n in blink_names()]
+    deltas, zone = blink_deltas(tpl)
     eyelid = eyelid_closure(verts, pose, state.rest, deltas)
     end = residual[1:, 1]
     med = float(np.median(end)) if len(end) else float("nan")
@@ -133,13 +134,10 @@ def report(res, inputs, cfg, chunks: list, cams, tpl, a: int, b: int) -> None:
         gt_report(res, inputs["gt_tracking"], verts, tpl, a, b)
 
     # wireframes: three views at the QA frame and at the strongest blink
-    reader = FrameReader(inputs["ingest"])
-    _, factor = _cams_factor(inputs, cfg, reader)
-    imgs = Frames(reader, cams, factor)
+    cams = imgs.cams
     tracked = np.asarray(tpl.tracked_mask, bool)
     fa = tpl.faces[tracked[tpl.faces].all(axis=1)]
     e = np.unique(np.sort(np.concatenate([fa[:, [0, 1]], fa[:, [1, 2]], fa[:, [2, 0]]]), axis=1), axis=0)
-    zone = (np.linalg.norm(deltas[0], axis=1) + np.linalg.norm(deltas[1], axis=1)) > BLINK_DELTA_MM
     keep = zone[e].any(axis=1) | (np.arange(len(e)) % 3 == 0)             # every eyelid edge, a third of the rest
     e = e[keep]
     qa = (F // 2) if cfg.qa_frame < 0 else min(max(cfg.qa_frame - a, 0), F - 1)
@@ -210,9 +208,3 @@ def gt_report(res, raw, verts: np.ndarray, tpl, a: int, b: int) -> None:
     fig.colorbar(sc, ax=ax, label="mean error (mm)")
     fig.tight_layout()
     res.figure("gt_error_map", png(fig), caption="mean vertex error over the frames, on the template (front view)")
-
-
-def _cams_factor(inputs, cfg, reader):
-    from stages.track.run import cameras
-
-    return cameras(inputs, cfg, reader)

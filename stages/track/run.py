@@ -24,7 +24,7 @@ from capture_pipeline.errors import ConfigError, InputError
 from capture_pipeline.geometry.uv import pack_udim, udim_tiles
 from capture_pipeline.schemas import mesh_sequence
 from capture_pipeline.schemas.rig import RigCamera, parse_rig
-from capture_pipeline.schemas.template import Template
+from capture_pipeline.schemas.template import BLINK_NAMES, Template
 from stages.track import blink
 from stages.track import photometric as ph
 
@@ -68,7 +68,7 @@ def load_template(inputs) -> Template:
     raw = inputs.get("template")
     tpl = template_from_raw(raw)
     where = f"template {raw.location if raw is not None else tpl.name}"
-    for name in blink_names():
+    for name in BLINK_NAMES:
         d = tpl.blink.get(name)
         if d is None or not np.any(d):
             raise InputError(f"{where}: member 'blink': delta '{name}' missing or all zero; the blink "
@@ -79,10 +79,11 @@ def load_template(inputs) -> Template:
     return tpl
 
 
-def blink_names() -> tuple[str, str]:
-    from capture_pipeline.schemas.template import BLINK_NAMES
-
-    return BLINK_NAMES
+def blink_deltas(tpl: Template) -> tuple[list[np.ndarray], np.ndarray]:
+    """The template's ``eyeBlink_L`` / ``eyeBlink_R`` deltas ``(V, 3)`` float64 and the
+    blink zone ``(V,)``: the vertices either moves by more than :data:`BLINK_DELTA_MM`."""
+    deltas = [np.asarray(tpl.blink[n], np.float64) for n in BLINK_NAMES]
+    return deltas, (np.linalg.norm(deltas[0], axis=1) + np.linalg.norm(deltas[1], axis=1)) > BLINK_DELTA_MM
 
 
 def cameras(inputs, cfg: Config, reader) -> tuple[list[RigCamera], int]:
@@ -317,8 +318,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     weights = ph.region_weights(tpl.regions, tpl.region_names, tracked)
     stable = tracked & np.isin(tpl.regions, [tpl.region_names.index(n) for n in STABLE_REGIONS
                                              if n in tpl.region_names])
-    deltas = [np.asarray(tpl.blink[n], np.float64) for n in blink_names()]
-    blink_zone = (np.linalg.norm(deltas[0], axis=1) + np.linalg.norm(deltas[1], axis=1)) > BLINK_DELTA_MM
+    deltas, blink_zone = blink_deltas(tpl)
     imgs = Frames(reader, cams, factor)
     pc = photometric_config(cfg)
     t_phase = {"register": 0.0, "flow": 0.0, "optimise": 0.0, "io": 0.0}
@@ -360,6 +360,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         todo = frames
     reference = ph.reference_appearance(imgs(a), cams, st.reference, tpl.faces, tracked, a, pc)
     prev = st.last
+    pose_prev = head_pose(st.rest, prev, stable)
     residuals = list(st.residuals)
     for f in progress.track(todo, f"track frames {frames.start}-{frames.stop - 1}", every_s=30.0):
         prev_imgs, cur = imgs(f - 1), imgs(f)
@@ -368,7 +369,6 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         if cfg.flow_init:
             d = flow_displacements(prev, tpl.faces, tracked, cams, prev_imgs, cur, config=pc)
             start[tracked] += d
-        pose_prev = head_pose(st.rest, prev, stable)
         w = photometric_closure(cur, cams, pose_prev, st.eyes, st, st.closure_raw[f - a])
         w = np.where(np.isfinite(w), w, st.closure[f - a])
         anchor = prev
@@ -396,8 +396,9 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
                     f"{cfg.divergence_ratio:g}x; track.divergence_ratio); nothing of this chunk was stored")
         residuals.append(res.residual_end)
         prev = res.vertices
+        pose_prev = head_pose(st.rest, prev, stable)
         out_v.append(prev)
-        out_pose.append(head_pose(st.rest, prev, stable))
+        out_pose.append(pose_prev)
         out_blink.append(w)
         out_res.append([res.residual_start, res.residual_end])
         out_views.append(res.view_fraction)
@@ -426,7 +427,7 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
 
     a, b = frame_range(inputs, cfg)
     reader = FrameReader(inputs["ingest"])
-    cams, _ = cameras(inputs, cfg, reader)
+    cams, factor = cameras(inputs, cfg, reader)
     tpl = load_template(inputs)
     res = Result(schema=mesh_sequence.SCHEMA)
     u0, v0, nu, nv = udim_tiles(tpl.uvs)
@@ -434,5 +435,5 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
     mesh_sequence.write_topology(res, tpl.faces, uvs, tpl.face_uvs, n_frames=b - a, n_vertices=tpl.n_vertices,
                                  chunk_frames=cfg.chunk_frames, udim_tiles=[nu, nv], first_frame=a,
                                  cameras=[c.id for c in cams], template=tpl.name)
-    report(res, inputs, cfg, chunks, cams, tpl, a, b)
+    report(res, inputs, cfg, chunks, Frames(reader, cams, factor), tpl, a, b)
     return res
