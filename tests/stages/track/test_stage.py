@@ -25,6 +25,7 @@ from capture_pipeline.errors import InputError
 from capture_pipeline.geometry.rotation import rodrigues
 from capture_pipeline.schemas.mesh_sequence import MeshSequence
 from capture_pipeline.store import Store
+from stages.track.qa import series
 from tests.stages.track.test_photometric import SYNTH
 
 FRAMES = [0, 4]
@@ -65,9 +66,6 @@ def tracked(capture, store):
                 tr=gt["tracked_mask"].astype(bool), gt=gt)
 
 
-def _series(view, prefix: str) -> np.ndarray:
-    return np.concatenate([np.asarray(view.array(m)) for m in sorted(view.members()) if m.startswith(prefix + "/")])
-
 
 @pytest.mark.slow
 def test_sequence_is_the_templates_topology_with_per_frame_data(tracked):
@@ -81,10 +79,10 @@ def test_sequence_is_the_templates_topology_with_per_frame_data(tracked):
     np.testing.assert_array_equal(ms.faces, tpl.faces)
     assert ms.uvs.min() >= 0 and ms.uvs.max() <= 1
     n = ms.n_frames
-    assert _series(view, "pose").shape == (n, 3, 4)
-    assert _series(view, "blink").shape == (n, 2)
-    assert _series(view, "residual").shape == (n, 2)
-    assert _series(view, "views").shape == (n, len(view.attrs["cameras"]))
+    assert series([view], "pose").shape == (n, 3, 4)
+    assert series([view], "blink").shape == (n, 2)
+    assert series([view], "residual").shape == (n, 2)
+    assert series([view], "views").shape == (n, len(view.attrs["cameras"]))
     assert np.isfinite(tracked["V"]).all()
 
 
@@ -95,7 +93,7 @@ def test_motion_and_pose_follow_the_ground_truth(tracked):
     (measured 0.09-0.11 mm against 0.3-0.46 mm of true motion); the head rotation relative
     to frame 0 within 0.1 deg of the truth (measured <= 0.04)."""
     V, G, tr = tracked["V"], tracked["G"], tracked["tr"]
-    pose = _series(tracked["view"], "pose")
+    pose = series([tracked["view"]], "pose")
     gt = tracked["gt"]
     report = []
     for f in range(1, len(V)):
@@ -124,18 +122,31 @@ def test_absolute_error_meets_the_issue_bound(tracked):
 # ---------------------------------------------------------------- cache, resume, gt
 
 
+def _run_events(raws: dict, store: Store, ov: dict) -> tuple:
+    """The track run's artifact and its chunk_done / cache_hit events for the track node."""
+    from capture_pipeline.engine.standalone import run_standalone
+
+    view, runner = run_standalone("track", raws, store=store, overrides=ov)
+    evs = [e for e in runner.events.events if e.get("node", "").endswith("/track")]
+    return view, evs
+
+
 @pytest.mark.slow
 def test_rerun_is_a_cache_hit_and_gt_is_never_read(tracked, capture, store, tmp_path):
-    """The same inputs again: the same artifact with nothing computed; the capture and rig
-    copied where no gt/ exists beside them: the same id (the tracker cannot read gt/)."""
-    again = run_stage("track", _raws(capture), store, OV)
+    """The same inputs again: the same artifact with nothing computed.  The capture and rig
+    copied where no gt/ exists beside them, tracked into a fresh store (so it computes):
+    the same id (the tracker cannot have read gt/)."""
+    again, evs = _run_events(_raws(capture), store, OV)
     assert again.id == tracked["view"].id
+    assert [e["event"] for e in evs] == ["cache_hit"]
     bare = tmp_path / "bare"
     (bare / "rig").mkdir(parents=True)
     shutil.copytree(capture / "capture", bare / "capture", copy_function=os.link)
     shutil.copy(capture / "gt" / "rig.json", bare / "rig" / "rig.json")
     assert not (bare / "gt").exists()
-    view = run_stage("track", {"capture": bare / "capture", "rig_dir": bare / "rig" / "rig.json"}, store, OV)
+    view, evs = _run_events({"capture": bare / "capture", "rig_dir": bare / "rig" / "rig.json"},
+                            Store(str(tmp_path / "fresh")), OV)
+    assert [e for e in evs if e["event"] == "chunk_done" and not e.get("cached")], "nothing was computed"
     assert view.id == tracked["view"].id
 
 
@@ -149,7 +160,9 @@ def test_a_lost_last_chunk_is_recomputed_from_the_carried_state(tracked, capture
     for k, aid in list(store.actions()):
         if aid in (chunks[-1], view.id):
             store.backend.delete(f"actions/{k[:2]}/{k[2:]}")
-    again = run_stage("track", _raws(capture), store, OV)
+    again, evs = _run_events(_raws(capture), store, OV)
+    done = [(e["chunk"], bool(e.get("cached"))) for e in evs if e["event"] == "chunk_done"]
+    assert done == [([0, 2], True), ([2, 4], False)], done
     assert again.id == view.id
 
 
