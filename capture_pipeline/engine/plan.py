@@ -58,14 +58,27 @@ class Planner:
 
     # ------------------------------------------------------------ edges
     def owner(self, level: str, oid: str) -> Owner:
+        if level == "dataset":
+            return self.ws.dataset
         return (self.ws.rigs if level == "rig" else self.ws.subjects)[oid]
+
+    def dataset_subjects(self, st: Stage) -> list[str]:
+        """The subjects a dataset-level stage gathers: those (sorted) for which every
+        required ``per_subject`` slot has a source that can run."""
+        out = []
+        for sid in sorted(self.ws.subjects):
+            o = self.ws.subjects[sid]
+            if all(inp.optional or self._choose(inp, o) is not None for inp in st.inputs
+                   if isinstance(inp, Input) and inp.per_subject):
+                out.append(sid)
+        return out
 
     def _slot_owner(self, src: Stage, owner: Owner) -> Owner | None:
         if src.level == owner.level:
             return owner
         if src.level == "rig" and owner.level == "subject":
             return self.ws.rigs.get(owner.rig) if owner.rig else None
-        return None  # a rig stage cannot consume a subject stage
+        return None  # a rig stage cannot consume a subject stage (nor a subject a dataset's)
 
     def available(self, name: str, owner: Owner) -> bool:
         """Whether stage ``name`` can run for ``owner`` (its required inputs exist)."""
@@ -80,8 +93,12 @@ class Planner:
                 if isinstance(inp, Raw):
                     if inp.kind not in owner.raws and not inp.optional:
                         ok = False
+                elif inp.per_subject:
+                    continue
                 elif self._choose(inp, owner) is None and not inp.optional:
                     ok = False
+            if ok and any(isinstance(i, Input) and i.per_subject for i in st.inputs):
+                ok = bool(self.dataset_subjects(st))
         self._avail[k] = ok
         return ok
 
@@ -103,6 +120,9 @@ class Planner:
         for inp in st.inputs:
             if isinstance(inp, Raw):
                 out[inp.name] = ("raw", inp.kind, owner.raws[inp.kind]) if inp.kind in owner.raws else None
+            elif inp.per_subject:
+                for sid in self.dataset_subjects(st):
+                    out[f"{inp.name}/{sid}"] = self._choose(inp, self.ws.subjects[sid])
             else:
                 out[inp.name] = self._choose(inp, owner)
         return out
@@ -123,6 +143,11 @@ class Planner:
                 sorted({self.ws.subjects[s].rig for s in sel if self.ws.subjects[s].rig}))
         owners += [self.ws.rigs[r] for r in rigs]
         owners += [self.ws.subjects[s] for s in sel]
+        # the dataset's stages gather every subject: they run when no subset is selected,
+        # or when named
+        named_dataset = any(n in self.stages and self.stages[n].level == "dataset" for n in (until, only))
+        if not subjects or named_dataset:
+            owners.append(self.ws.dataset)
         roots = [Node(n, o.level, o.id) for o in owners for n in self.stages
                  if self.available(n, o)]
         named = {until, only} - {None}
@@ -171,14 +196,15 @@ class Planner:
             if name not in self.stages:
                 raise ConfigError(f"{src} [stages.{name}]: unknown stage '{name}';"
                                   f" known stages: {', '.join(sorted(self.stages))}")
-        for o in list(self.ws.rigs.values()) + list(self.ws.subjects.values()):
+        for o in list(self.ws.rigs.values()) + list(self.ws.subjects.values()) + [self.ws.dataset]:
             for name in o.overrides:
                 if name not in self.stages:
                     raise ConfigError(f"{src} [{o.level}s.{o.id}.stages.{name}]: unknown stage '{name}';"
                                       f" known stages: {', '.join(sorted(self.stages))}")
             for kind, p in o.raws.items():
                 if not p.exists():
-                    raise ConfigError(f"{src} [{o.level}s.{o.id}].{kind}: path '{p}' does not exist")
+                    table = "dataset" if o.level == "dataset" else f"{o.level}s.{o.id}"
+                    raise ConfigError(f"{src} [{table}].{kind}: path '{p}' does not exist")
         for n in nodes:
             self.params(n)
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from capture_pipeline.errors import ConfigError
 
-Level = Literal["rig", "subject"]
+Level = Literal["rig", "subject", "dataset"]
 
 
 # ---------------------------------------------------------------- declarations
@@ -44,11 +44,17 @@ class Input:
     first one that can run for this rig/subject (e.g. ``("track", "import_meshes")``:
     tracked meshes when tracking exists and is configured, else an external sequence).
     A subject-level stage may name a rig-level stage: it gets the subject's rig's.
+
+    ``per_subject`` (dataset-level stages): the slot is filled once per subject, by that
+    subject's node of the first source that can run for it, as the slots
+    ``<name>/<subject>`` (:meth:`Inputs.per_subject` gathers them).  The dataset's subjects
+    are those for which every required per-subject slot has a source.
     """
 
     name: str
     sources: tuple[str, ...] = ()
     optional: bool = False
+    per_subject: bool = False
 
     def __post_init__(self) -> None:
         if not self.sources:
@@ -285,6 +291,11 @@ class Inputs(dict):
 
     rig_id: str | None = None
     subject_id: str | None = None
+
+    def per_subject(self, name: str) -> dict[str, Any]:
+        """A ``per_subject`` slot's views by subject id, in sorted order."""
+        pre = name + "/"
+        return {k[len(pre):]: self[k] for k in sorted(self) if k.startswith(pre)}
 
     @property
     def memo(self) -> Memo:

@@ -20,7 +20,11 @@ A workspace is a folder holding ``workspace.toml``::
     gt_textures = "path"     # synthetic captures: true textures (texture QA only)
     gt_tracking = "path"     # synthetic captures: gt/tracking.npz (track QA only)
 
-    [stages.<stage>]         # config overrides for every subject / rig
+    [dataset]                # the dataset-level stages (export): every subject together
+    name = "dataset"         # its owner id (refs dataset/<name>/<stage>)
+    template = "path"        # template package for them (default: the bundled ICT)
+
+    [stages.<stage>]         # config overrides for every subject / rig / the dataset
     key = value
     [subjects.<subject_id>.stages.<stage>]   # overrides for one subject
 
@@ -37,6 +41,7 @@ from pathlib import Path
 from capture_pipeline.errors import ConfigError
 
 RIG_RAW_KINDS = ("session", "rig_dir")
+DATASET_RAW_KINDS = ("template",)
 SUBJECT_RAW_KINDS = ("capture", "meshes", "registration", "template", "gt_textures", "gt_tracking")
 EXECUTORS = ("serial", "process", "dask")
 FILENAME = "workspace.toml"
@@ -63,6 +68,7 @@ class Workspace:
     subjects: dict[str, Owner] = field(default_factory=dict)
     stage_overrides: dict[str, dict] = field(default_factory=dict)
     source: str = ""
+    dataset: Owner = field(default_factory=lambda: Owner("dataset", "dataset"))
 
     @property
     def log_dir(self) -> Path:
@@ -105,7 +111,7 @@ def load(path: str | os.PathLike, check_paths: bool = True) -> Workspace:
         raise ConfigError(f"{p}: not UTF-8 text") from None
     root = p.parent.absolute()
     f = str(p)
-    known = {"workspace", "rigs", "subjects", "stages"}
+    known = {"workspace", "rigs", "subjects", "stages", "dataset"}
     for k in data:
         if k not in known:
             raise ConfigError(f"{f}: unknown top-level key '{k}'; expected one of {sorted(known)}")
@@ -162,6 +168,18 @@ def load(path: str | os.PathLike, check_paths: bool = True) -> Workspace:
         if "capture" not in o.raws:
             raise ConfigError(f"{f} [subjects.{sid}]: missing key 'capture' (the subject's capture folder)")
         ws.subjects[sid] = o
+    ds = _expect_table(data.get("dataset", {}), f"{f} [dataset]")
+    for k, v in ds.items():
+        where = f"{f} [dataset].{k}"
+        if k == "name":
+            name = _expect_str(v, where)
+            if not name.replace("_", "").replace("-", "").isalnum():
+                raise ConfigError(f"{where}: expected letters, digits, '_' or '-', found {v!r}")
+            ws.dataset.id = name
+        elif k in DATASET_RAW_KINDS:
+            ws.dataset.raws[k] = raw_path(v, where)
+        else:
+            raise ConfigError(f"{where}: unknown key; expected name or {', '.join(DATASET_RAW_KINDS)}")
     for s, c in _expect_table(data.get("stages", {}), f"{f} [stages]").items():
         ws.stage_overrides[s] = dict(_expect_table(c, f"{f} [stages.{s}]"))
     return ws

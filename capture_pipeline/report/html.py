@@ -35,7 +35,7 @@ from urllib.parse import quote
 import jinja2
 import numpy as np
 
-LEVELS = ("rig", "subject")
+LEVELS = ("rig", "subject", "dataset")
 #: "blocked" (an input is not available yet) is not in the Page contract but the runner's
 #: NodeState names it; it is rendered rather than rejected.
 STATUSES = ("done", "stale", "missing", "failed", "blocked")
@@ -414,7 +414,7 @@ def _index_context(site: Site, paths: dict[tuple, str]) -> dict:
                               "n_failed": len(failed), "error": p.error, "log": p.log,
                               "version": p.version})
             rows.append({"owner": owner, "cells": cells})
-        grids.append({"level": level, "title": "Rigs" if level == "rig" else "Subjects",
+        grids.append({"level": level, "title": {"rig": "Rigs", "subject": "Subjects", "dataset": "Dataset"}[level],
                       "stages": cols, "rows": rows})
     shown = [s for s in STATUSES if s != "blocked" or counts[s]]
     return {"site": site, "grids": grids, "failures": failures, "failed_pages": failed_pages,
