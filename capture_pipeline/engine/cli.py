@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import shutil
 import sys
 from pathlib import Path
 from typing import List, Optional
@@ -121,6 +123,43 @@ def run(workspace: Path = typer.Option(..., "--workspace", "-w", help="workspace
         r.executor.close()
     hits = sum(1 for e in r.events.events if e["event"] == "cache_hit")
     _echo(f"{len(done)} node(s) done ({hits} cached); log: {r.events.path}")
+
+
+@app.command()
+def export(workspace: Path = typer.Option(..., "--workspace", "-w", help="workspace folder"),
+           out: Optional[Path] = typer.Option(None, help="where the package goes (default: WORKSPACE/export)"),
+           stage: str = typer.Option("export", help="the dataset-level stage whose artifact is the package"),
+           executor: Optional[str] = typer.Option(None, help="serial | process | dask"),
+           scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address (else a LocalCluster)"),
+           workers: Optional[int] = typer.Option(None, help="worker processes (0 = all cores)")):
+    """Run every subject up to the dataset's export (what is missing only), then write the
+    package's files to OUT, each hashed while it is written."""
+    from capture_pipeline.store.checkout import checkout as do_checkout
+
+    r = _runner(workspace, executor, workers, scheduler)
+    if stage not in r.stages or r.stages[stage].level != "dataset":
+        known = sorted(n for n, s in r.stages.items() if s.level == "dataset")
+        raise ConfigError(f"--stage {stage}: not a dataset-level stage; expected one of {', '.join(known)}")
+    try:
+        r.run(until=stage)
+    finally:
+        r.executor.close()
+    ref = f"dataset/{r.ws.dataset.id}/{stage}"
+    target = (out if out is not None else r.ws.root / "export").absolute()
+    # a new package replaces the old one whole: no file of an earlier export (a subject since
+    # dropped) lingers beside it
+    fresh, old = target.with_name(target.name + ".new"), target.with_name(target.name + ".old")
+    for p in (fresh, old):
+        shutil.rmtree(p, ignore_errors=True)
+    files = do_checkout(r.store.view(r.store.resolve(ref)), fresh, label=ref)
+    if target.exists():
+        os.replace(target, old)
+    os.replace(fresh, target)
+    shutil.rmtree(old, ignore_errors=True)
+    _echo(f"{ref}: {len(files)} file(s) written to {target}")
+    for sub in ("textalker", "vocaset", "shards"):
+        if (target / sub).is_dir():
+            _echo(f"  {target / sub}")
 
 
 @app.command()

@@ -1,4 +1,5 @@
-"""The ``texture`` artifact as later stages read it (blend, export): per frame
+"""The ``texture`` artifact as later stages read it (blend, export), and the ``blend`` stage's
+(:func:`read_blended`, export): per frame
 ``textures/<frame:06d>.exr``, an ``(R, R, 4)`` linear half-float RGBA texture in the
 template's packed UV layout, A = coverage (0 unseen .. 1 fully trusted); frames named by
 capture frame number.  The texture stage's module docstring lists its other members."""
@@ -38,3 +39,19 @@ def read_texture(view, frame: int) -> np.ndarray:
         raise InputError(f"texture {name}: shape {img.shape}, expected a square (R, R, 4) RGBA "
                          "texture with A = coverage")
     return img
+
+
+#: The ``blend`` stage's artifact (schema ``blended_texture``): the same member names,
+#: ``(R, R, 3)`` linear half RGB, every texel set.
+BLENDED_SCHEMA = "blended_texture"
+
+
+def read_blended(view, frame: int) -> np.ndarray:
+    """Frame ``frame``'s blended texture ``(R, R, 3)`` float32 linear RGB."""
+    from capture_pipeline.exchange.images import decode_exr
+
+    name = texture_member(frame)
+    img = decode_exr(view.bytes(name), f"blended texture {name}")
+    if img.ndim != 3 or img.shape[2] not in (3, 4) or img.shape[0] != img.shape[1]:
+        raise InputError(f"blended texture {name}: shape {img.shape}, expected a square (R, R, 3) RGB texture")
+    return np.ascontiguousarray(img[:, :, :3])
