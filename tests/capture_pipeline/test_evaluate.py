@@ -22,14 +22,14 @@ from capture_pipeline.exchange.images import write_png
 TPL = np.array([[0.0, 0, 0], [10, 0, 0], [0, 10, 0], [0, 0, 10]])  # V = 4: lips 0, 1; upper face 2, 3
 
 
-def _layout(root, seqs, templates=None, lve="0, 1", fdd="2, 3"):
+def _layout(root, seqs, templates=None, lve="0, 1", fdd="2, 3", protocol=4):
     """A VOCASET-layout GT folder: vertices_npy/<name>.npy (T, 3V) float32, templates.pkl
-    (protocol 4), regions/lve.txt and regions/fdd.txt."""
+    (protocol 4 unless told), regions/lve.txt and regions/fdd.txt."""
     (root / "vertices_npy").mkdir(parents=True)
     for name, v in seqs.items():
         np.save(root / "vertices_npy" / f"{name}.npy", v.reshape(len(v), -1).astype(np.float32))
     with open(root / "templates.pkl", "wb") as f:
-        pickle.dump(templates or {"subjA": TPL.astype(np.float32)}, f, protocol=4)
+        pickle.dump(templates or {"subjA": TPL.astype(np.float32)}, f, protocol=protocol)
     (root / "regions").mkdir()
     if lve is not None:
         (root / "regions" / "lve.txt").write_text(lve)
@@ -90,11 +90,12 @@ def test_vertices_per_sequence_and_pooled_by_hand(tmp_path):
 def test_scale_and_overlapping_frames(tmp_path):
     """--scale 10 (coordinates in cm) gives LVE and FDD x 100, MVE x 10; a prediction one
     frame longer than its GT (garbage in the extra frame) is compared on the overlap only,
-    and CodeTalker's <name>_condition_<subject>.npy is paired with <name>."""
+    CodeTalker's <name>_condition_<subject>.npy is paired with <name>, and a protocol-2
+    templates.pkl (Python 3 writes the array bytes through _codecs.encode there) reads."""
     gt, pred = _case()
     p1 = np.concatenate([pred["subjA_s01"], np.full((1, 4, 3), 99.0)])
     preds = {"subjA_s01_condition_subjB": p1, "subjA_s02": pred["subjA_s02"]}
-    r = evaluate_vertices(_preds(tmp_path / "pred", preds), _layout(tmp_path / "gt", gt), scale=10.0)
+    r = evaluate_vertices(_preds(tmp_path / "pred", preds), _layout(tmp_path / "gt", gt, protocol=2), scale=10.0)
     s1 = r["sequences"][0]
     assert (s1["name"], s1["gt"], s1["frames"], s1["frames_pred"]) == ("subjA_s01_condition_subjB", "subjA_s01", 4, 5)
     assert r["mean"]["lve_mm2"] == pytest.approx(1100 / 3) and r["mean"]["mve_mm"] == pytest.approx(70 / 12)
