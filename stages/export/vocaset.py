@@ -10,10 +10,11 @@ the last two characters, and the splits keep sentences 1..40 only; the ``.npy`` 
 contain ``wav``.
 
 Sentences: the subject's speech cut at silences (:func:`sentences`): frames of 10 ms whose
-RMS is more than ``silence_db`` below the loudest are silent; a cut lies in the middle of
-every silence of at least ``min_silence_s``; a stretch longer than ``max_s`` is cut again at
-its quietest frame, one shorter than ``min_s`` is merged into its neighbour across the
-shorter silence (or dropped when it stands alone).  Cuts fall on 60 FPS frame boundaries and
+RMS is more than ``silence_db`` below the loudest, or below -60 dBFS, are silent; a cut lies in the middle of
+every silence of at least ``min_silence_s`` (the take's first and last sentences keep half of
+that before and after their speech); a stretch longer than ``max_s`` is cut again at
+its quietest frame, one shorter than ``min_s`` is merged into the sentence before it (the one
+after it, for the first), or dropped when that would pass ``max_s``.  Cuts fall on 60 FPS frame boundaries and
 each sentence's audio is exactly its frames' samples (:func:`capture_pipeline.exchange.shards.audio_bounds`).
 """
 
@@ -28,6 +29,9 @@ from capture_pipeline.errors import ConfigError, InputError
 
 #: FaceFormer's vocaset splits use sentences 1..40 (``range(1, 41)``); later ones are never read.
 MAX_SENTENCES = 40
+#: Below this RMS level (dB re full scale) a 10 ms frame is silent whatever the loudest is: a
+#: room-noise floor (the simulator's is about -70 dBFS) never counts as speech.
+SILENCE_FLOOR_DBFS = -60.0
 #: VOCASET's own frame rate: the vertices are written at it, their loader halves it.
 VOCASET_FPS = 60
 
@@ -59,7 +63,7 @@ def _frame_rms_db(audio: np.ndarray, sr: int, hop_s: float) -> np.ndarray:
     n = len(audio) // hop
     x = audio[: n * hop].astype(np.float64).reshape(n, hop)
     rms = np.sqrt((x * x).mean(axis=1) + 1e-20)
-    return 20 * np.log10(rms / max(rms.max(), 1e-10))
+    return 20 * np.log10(rms / max(rms.max(), 1e-10)), 20 * np.log10(rms)
 
 
 def sentences(audio: np.ndarray, sr: int, n_frames: int, fps: int = VOCASET_FPS, *,
@@ -69,8 +73,8 @@ def sentences(audio: np.ndarray, sr: int, n_frames: int, fps: int = VOCASET_FPS,
     ``audio`` (mono, ``sr``, sample 0 at frame 0's instant); see the module docstring."""
     if audio.ndim != 1:
         raise ValueError(f"sentences: audio must be (N,), got {audio.shape}")
-    db = _frame_rms_db(audio, sr, hop_s)
-    loud = db > -silence_db
+    db, dbfs = _frame_rms_db(audio, sr, hop_s)
+    loud = (db > -silence_db) & (dbfs > SILENCE_FLOOR_DBFS)
     # silent runs -> cut points at their middles (in hops)
     cuts = [0]
     i, n = 0, len(loud)
@@ -86,6 +90,11 @@ def sentences(audio: np.ndarray, sr: int, n_frames: int, fps: int = VOCASET_FPS,
         i = j
     cuts.append(n)
     segs = [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a and loud[a:b].any()]
+    if segs:  # the take's leading and trailing silence: kept as far as a cut would keep it
+        pad = int(round(min_silence_s / 2 / hop_s))
+        on = np.flatnonzero(loud)
+        segs[0] = (max(segs[0][0], int(on[0]) - pad), segs[0][1])
+        segs[-1] = (segs[-1][0], min(segs[-1][1], int(on[-1]) + 1 + pad))
     # too long: cut again at the quietest hop near the middle half
     out: list[tuple[int, int]] = []
     max_h, min_h = int(max_s / hop_s), int(np.ceil(min_s / hop_s))

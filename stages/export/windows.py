@@ -36,7 +36,7 @@ def window_starts(j0: int, j1: int, prev: int, window: int, stride: int) -> list
 
 def write_shards(res, inputs, cfg, plans, splits, surface, gmin, gmax) -> dict:
     """The ``shards/<split>/`` members; returns per split the windows and shards written."""
-    from capture_pipeline.exchange.shards import audio_bounds, encode_window, pack_shards
+    from capture_pipeline.exchange.shards import audio_bounds, encode_window, pack_shards, window_key
     from stages.export.run import texture_png
 
     captures, meshes, textures = (inputs.per_subject(k) for k in ("capture", "meshes", "textures"))
@@ -60,13 +60,17 @@ def write_shards(res, inputs, cfg, plans, splits, surface, gmin, gmax) -> dict:
                 sample = encode_window(subject=p.sid, start=s, prev=cfg.prev, window=cfg.window, fps=cfg.fps,
                                        sample_rate=SAMPLE_RATE, audio=vocal[a0:a1],
                                        offsets=off if "offsets" in cfg.shard_payload else None,
-                                       motion=motion, textures=tex)
-                per_split.setdefault(split, []).append(sample)
+                                       motion=motion, textures=tex, extra={
+                                           "split": split, "offsets_from": "export frame 000001 (frame 0 here)",
+                                           "vertices": "the export surface (template vertex_index)",
+                                           "motion": "(d - gmin) / (gmax - gmin), stat_seq_diff_global.npy",
+                                           "textures": "Textures_512 resized, 8-bit sRGB"})
+                per_split.setdefault(split, []).append((window_key(p.sid, s), sample))
     doc = {}
     for split, samples in sorted(per_split.items()):
         names = []
         for name, data in pack_shards(samples, shard_bytes=cfg.shard_bytes):
             res.file(f"shards/{split}/{name}", data, media_type="application/x-tar")
             names.append(name)
-        doc[split] = {"windows": len(samples), "shards": names}
+        doc[split] = {"windows": len(samples), "shards": [n for n in names if n.endswith(".tar")]}
     return doc
