@@ -115,7 +115,7 @@ def _check(name: str, a, shape: tuple, dtype: str) -> np.ndarray:
     if a.dtype != np.dtype(dtype):
         raise InputError(f"{name}: expected dtype {np.dtype(dtype).name}, got {a.dtype.name}")
     if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)) or 0 in a.shape:
-        want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
+        want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
         raise InputError(f"{name}: expected shape {want}, got {a.shape}")
     return a
 
@@ -239,7 +239,7 @@ def decode_window(members: dict[str, bytes], fields: Iterable[str] | None = None
         if mname not in members:
             raise InputError(f"{where}: sample {key}: missing member {mname}")
         try:
-            a = np.lib.format.read_array(io.BytesIO(members[mname]), allow_pickle=False)
+            a = npy_array(members[mname])
         except (ValueError, OSError, EOFError) as e:
             raise InputError(f"{where}: member {mname}: not a readable NPY array ({e})") from None
         if a.dtype != np.dtype(dtype) or a.shape != shape:
@@ -247,6 +247,21 @@ def decode_window(members: dict[str, bytes], fields: Iterable[str] | None = None
                              f"got {a.dtype.name} {a.shape}")
         out[name] = a
     return out
+
+
+def npy_array(buf: bytes | bytearray) -> np.ndarray:
+    """An NPY file's array viewing ``buf`` (no copy: writable when ``buf`` is a bytearray);
+    C order and no pickles only, as :func:`encode_window` writes them."""
+    head = io.BytesIO(bytes(memoryview(buf)[:_BLOCK * 128]))  # NPY v1/v2 headers are far shorter
+    version = np.lib.format.read_magic(head)
+    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, fortran, dtype = read(head)
+    if fortran or dtype.hasobject:
+        raise ValueError("Fortran order or object arrays are not written by encode_window")
+    n = int(np.prod(shape, dtype=np.int64))
+    if len(buf) - head.tell() != n * dtype.itemsize:
+        raise ValueError(f"{len(buf) - head.tell()} data bytes, expected {n * dtype.itemsize} for {shape}")
+    return np.frombuffer(buf, dtype, n, head.tell()).reshape(shape)
 
 
 def _decode_pngs(members: dict[str, bytes], key: str, shape: tuple, where: str) -> np.ndarray:
@@ -382,15 +397,19 @@ def read_index(data: bytes, where: str = INDEX_NAME) -> dict:
     return idx
 
 
-def _read_exact(f: BinaryIO, n: int) -> bytes:
-    chunks, left = [], n
-    while left > 0:
-        b = f.read(left)
-        if not b:
+def _read_exact(f: BinaryIO, n: int) -> bytearray:
+    """Up to ``n`` bytes (fewer only at the end of ``f``), into a bytearray: the arrays
+    decoded from it are writable views (torch.from_numpy takes them without a copy)."""
+    out = bytearray(n)
+    view, got = memoryview(out), 0
+    while got < n:
+        k = f.readinto(view[got:])
+        if not k:
+            view.release()
+            del out[got:]
             break
-        chunks.append(b)
-        left -= len(b)
-    return b"".join(chunks)
+        got += k
+    return out
 
 
 def iter_members(f: BinaryIO, where: str, limit: int | None = None) -> Iterator[tuple[str, bytes]]:
@@ -404,7 +423,7 @@ def iter_members(f: BinaryIO, where: str, limit: int | None = None) -> Iterator[
         if len(h) < _BLOCK:
             raise InputError(f"{where}: truncated {after}: a tar header is cut short "
                              f"({len(h)} of {_BLOCK} bytes), the file ends early")
-        if h == b"\0" * _BLOCK:
+        if not any(h):
             if limit is not None:
                 raise InputError(f"{where}: the tar ends {after}, the index expects more members")
             return
