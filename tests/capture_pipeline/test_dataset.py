@@ -17,7 +17,7 @@ from capture_pipeline.errors import InputError
 from capture_pipeline.exchange.shards import audio_bounds, encode_window, pack_shards, window_key
 
 try:  # the store's moto S3 server fixture (tests/capture_pipeline/store/test_s3.py)
-    from tests.capture_pipeline.store.test_s3 import s3  # noqa: F401
+    from tests.capture_pipeline.store.test_s3 import s3
 except pytest.skip.Exception:  # s3fs or moto not installed: only the s3 test skips
 
     @pytest.fixture
