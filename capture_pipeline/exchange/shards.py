@@ -54,8 +54,8 @@ FORMAT_VERSION = 1
 INDEX_NAME = "index.json"
 #: the payloads a window can carry (besides its JSON), in member order
 FIELDS = ("audio", "offsets", "motion", "textures")
-#: libdeflate level of the texture PNGs: 6 is within 2% of level 9's size on the template
-#: albedo at 256 and 512 at a third of the time (bench/bench_shards.py reports both)
+#: libdeflate level of the texture PNGs: level 9 takes 3.3x the time for at most 1.4% fewer
+#: bytes (the template albedo + noise at 256 and 512: bench/results/shards.json, png_levels)
 PNG_LEVEL = 6
 TEXTURE_FORMATS = ("png", "npy")
 
