@@ -33,6 +33,7 @@ BUILTIN: tuple[str, ...] = (
     "stages.texture",
     "stages.blend",
     "stages.align",
+    "stages.export",
 )
 
 #: The entry-point group through which installed distributions add stages.

@@ -128,6 +128,13 @@ def _surface(inputs):
     return t, textalker.export_surface(t)
 
 
+def surface_digest(surface) -> str:
+    """Content digest of an export surface (its vertices, UVs and faces as written)."""
+    h = blake3.blake3(np.ascontiguousarray(surface.vertex_index, dtype=np.int64).tobytes())
+    h.update((surface.attrs_text + surface.faces_text).encode())
+    return h.hexdigest()
+
+
 def _check_topology(t, ms: MeshSequence, sid: str) -> None:
     if ms.n_vertices != t.n_vertices:
         raise InputError(f"export: subject '{sid}': meshes have {ms.n_vertices} vertices, template "
@@ -141,7 +148,7 @@ def subject_range(inputs, cfg: Config, p: SubjectPlan, surface) -> np.ndarray:
 
     view = inputs.per_subject("meshes")[p.sid]
     key = blake3.blake3(json.dumps({"export_range": VERSION, "meshes": view.id, "start": p.start,
-                                    "step": p.step, "n": p.n, "surface": surface.digest},
+                                    "step": p.step, "n": p.n, "surface": surface_digest(surface)},
                                    sort_keys=True).encode()).hexdigest()
 
     def build() -> bytes:
@@ -205,7 +212,9 @@ def run_chunk(inputs, cfg: Config, frames: range) -> Result:
         res.file(f"{p.prefix()}/Models/{f}/face_aligned.obj", textalker.face_obj(v, surface).encode(),
                  media_type="model/obj")
         if j > 0:
-            mm = textalker.motion_map(v - ref, gmin, gmax, surface, size=cfg.motion_size)
+            # as TexTalker's loader differences them: float64 of the float32 positions
+            mm = textalker.motion_map(v.astype(np.float64) - ref.astype(np.float64), gmin, gmax, surface,
+                                      size=cfg.motion_size)
             res.file(f"{p.prefix()}/Models/{f}/diff.npy", _npy(mm))
         png, _ = texture_png(textures[p.sid], p.frame(j), cfg.texture_size)
         res.file(f"{p.prefix()}/Textures_512/{f}/face.png", png, media_type="image/png")
@@ -242,11 +251,11 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
                          "reference_capture_frame": p.start, "capture_fps": p.capture_fps,
                          "audio_samples": int(s1 - s0), "audio_s": round((s1 - s0) / SAMPLE_RATE, 4),
                          "video_s": round(p.n / cfg.fps, 4), "mesh_artifact": meshes[p.sid].id})
-    scale = float(np.abs(np.concatenate([gmin, gmax])).max())
+    scale = 1.0  # TexTalker's map script ignores it and inference divides by it (docs/textalker-format.md)
     res.file("textalker/assets/template.obj", textalker.template_obj(surface).encode(), media_type="model/obj")
     res.file("textalker/assets/stat_seq_diff_global.npy", textalker.stat_dict(gmin, gmax, scale))
-    res.file("textalker/assets/face_only_diff.npy", textalker.face_only_diff(surface, t, size=cfg.motion_size))
-    res.file("textalker/assets/uv_diff.txt", textalker.uv_diff_txt(surface, size=cfg.motion_size).encode())
+    res.file("textalker/assets/face_only_diff.npy", textalker.face_only_diff(surface))
+    res.file("textalker/assets/uv_diff.txt", textalker.uv_diff_txt(surface).encode())
     split_doc = splits_doc(cfg, ps, splits)
     res.json("textalker/splits.json", split_doc)
     if cfg.vocaset:

@@ -52,8 +52,9 @@ def write_shards(res, inputs, cfg, plans, splits, surface, gmin, gmax) -> dict:
             for s in window_starts(j0, j1, cfg.prev, cfg.window, cfg.stride):
                 js = range(s - cfg.prev, s + cfg.window)
                 off = np.stack([ms.vertices_at(p.frame(j))[idx] - ref for j in js]).astype(np.float32)
-                motion = (np.stack([textalker.motion_map(o, gmin, gmax, surface, size=cfg.motion_size)
-                                    for o in off]) if "motion" in cfg.shard_payload else None)
+                motion = (np.stack([textalker.motion_map(o.astype(np.float64), gmin, gmax, surface,
+                                                         size=cfg.motion_size) for o in off])
+                          if "motion" in cfg.shard_payload else None)
                 tex = (np.stack([texture_png(textures[p.sid], p.frame(j), cfg.shard_texture_size)[1] for j in js])
                        if "textures" in cfg.shard_payload else None)
                 a0, a1 = audio_bounds(js.start, js.stop, cfg.fps, SAMPLE_RATE)

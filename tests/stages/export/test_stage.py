@@ -116,7 +116,8 @@ def test_motion_is_the_simulators_and_normalised_dataset_wide(exported):
 
     caps, _, out, _ = exported
     root = out / "textalker"
-    stat = np.load(root / "assets" / "stat_seq_diff_global.npy", allow_pickle=True).item()
+    d = np.load(root / "assets" / "stat_seq_diff_global.npy", allow_pickle=True).item()
+    stat = {"gmin": [d[f"gmin_{k}"] for k in range(3)], "gmax": [d[f"gmax_{k}"] for k in range(3)]}
     surface = textalker.export_surface(default_template())
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     for r, sid in (("TexTalkData", "sa"), ("TexTalkData", "sb"), ("TexTalkData_TestB", "sc")):
@@ -134,10 +135,10 @@ def test_motion_is_the_simulators_and_normalised_dataset_wide(exported):
         assert np.median(errs) < 0.3, (sid, np.median(errs))
         k = N30 // 2
         v = _obj_vertices(d / f"{k:06d}" / "face_aligned.obj")
-        expect = textalker.motion_map((v - v1).astype(np.float32), np.asarray(stat["gmin"]),
+        expect = textalker.motion_map(v - v1, np.asarray(stat["gmin"]),
                                       np.asarray(stat["gmax"]), surface, size=256)
         got = np.load(d / f"{k:06d}" / "diff.npy")
-        assert np.abs(got - expect).max() < 1e-5  # the OBJ's text rounds the vertices (~1e-6 mm)
+        assert np.array_equal(got, expect)  # the OBJ's numbers read back exactly
     np.testing.assert_allclose(stat["gmin"], lo, atol=1e-4)
     np.testing.assert_allclose(stat["gmax"], hi, atol=1e-4)
 
