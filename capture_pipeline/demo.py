@@ -20,6 +20,9 @@ DEMO_SYNTH = dict(frames=30, scale=0.125, cameras=24, seed=7, texture_size=1024)
 #: At 1/8 scale (512x375 views) a 1024 texture has about one texel per camera pixel on
 #: the skin: more texels would only interpolate.
 DEMO_STAGES = {"texture": {"resolution": 1024, "geometry_resolution": 1024}}
+#: The demo's takes are half a second (15 frames at 30 FPS): the export is shown on them with
+#: its length rule and windows scaled down (a real dataset keeps min_frames = 301).
+DEMO_EXPORT = {"min_frames": 10, "window": 8, "prev": 2, "shard_texture_size": 64}
 
 
 def _progress_lines(every_s: float = 5.0):
@@ -64,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     params = dict(DEMO_SYNTH, frames=args.frames, scale=args.scale, cameras=args.cameras,
                   audio=str(speech_wav()))
     stages = {"texture": {"resolution": args.texture_resolution,
-                          "geometry_resolution": args.texture_resolution}}
+                          "geometry_resolution": args.texture_resolution}, "export": DEMO_EXPORT}
     print(f"[demo] synthetic capture {params} (cached by content)")
     data = cached_synth(progress=_progress_lines(), **params)
     (out).mkdir(parents=True, exist_ok=True)
@@ -84,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         runner = Runner(ws, executor=ex, events=EventLog(ws.log_dir / "events.jsonl"))
         try:
             done = runner.run()
+            # the dataset's package (every subject together) is built only when asked for
+            done.update(runner.run(until="export"))
         finally:
             ex.close()
         states = runner.status()
@@ -109,6 +114,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[demo] texture from {src}: "
                   + (f"PSNR {psnr:.2f} dB against the true texture" if psnr is not None else "no ground truth"))
     print(f"[demo] synthetic capture QA: {data / 'qa' / 'index.html'}")
+    aid = runner.store.get_ref(f"dataset/{ws.dataset.id}/export")
+    if aid:
+        import shutil
+
+        from capture_pipeline.store.checkout import checkout
+
+        shutil.rmtree(out / "export", ignore_errors=True)
+        checkout(runner.store.view(aid), out / "export", label=f"dataset/{ws.dataset.id}/export")
+        print(f"[demo] training package (TexTalker, VOCASET, shards): {out / 'export'}")
     print(f"[demo] report: {index}")
     return 0
 

@@ -128,8 +128,11 @@ class Planner:
         return out
 
     def plan(self, subjects: list[str] | None = None, until: str | None = None,
-             only: str | None = None) -> list[Node]:
-        """Nodes to consider, in topological order."""
+             only: str | None = None, datasets: bool = False) -> list[Node]:
+        """Nodes to consider, in topological order.  Dataset-level stages (every subject
+        together: the export) are planned only when named (``until`` / ``only``) or asked
+        for (``datasets``, e.g. for ``status``): a plain run builds subjects, and one
+        subject's change never makes a run rebuild the dataset's package."""
         for name in (until, only):
             if name is not None and name not in self.stages:
                 raise ConfigError(f"unknown stage '{name}'; known stages: {', '.join(sorted(self.stages))}")
@@ -143,10 +146,8 @@ class Planner:
                 sorted({self.ws.subjects[s].rig for s in sel if self.ws.subjects[s].rig}))
         owners += [self.ws.rigs[r] for r in rigs]
         owners += [self.ws.subjects[s] for s in sel]
-        # the dataset's stages gather every subject: they run when no subset is selected,
-        # or when named
         named_dataset = any(n in self.stages and self.stages[n].level == "dataset" for n in (until, only))
-        if not subjects or named_dataset:
+        if named_dataset or (datasets and not subjects):
             owners.append(self.ws.dataset)
         roots = [Node(n, o.level, o.id) for o in owners for n in self.stages
                  if self.available(n, o)]

@@ -177,7 +177,7 @@ class Runner:
         pl = self.planner
         done: dict[Node, str] = {}
         out = []
-        for n in pl.plan(subjects):
+        for n in pl.plan(subjects, datasets=True):
             ref_id = self.store.get_ref(n.ref)
             ins = pl.task_inputs(n, done)
             if ins is None:
