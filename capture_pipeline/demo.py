@@ -109,6 +109,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[demo] texture from {src}: "
                   + (f"PSNR {psnr:.2f} dB against the true texture" if psnr is not None else "no ground truth"))
     print(f"[demo] synthetic capture QA: {data / 'qa' / 'index.html'}")
+    from capture_pipeline.report.html import fmt_size, player_page, player_sizes
+
+    for subj in ("subj01", "subj01_tracked"):
+        if player_page(ws.report_dir, subj).is_file():
+            z = player_sizes(ws.report_dir, subj)
+            print(f"[demo] 4D player {subj}: {player_page(ws.report_dir, subj)} ({fmt_size(z['total'])} for "
+                  f"{z['n_frames']} frames; a one-minute subject at 60 FPS: {fmt_size(z['projected_minute_60fps'])})")
     print(f"[demo] report: {index}")
     return 0
 

@@ -34,6 +34,9 @@ from urllib.parse import quote
 
 import jinja2
 import numpy as np
+from markupsafe import Markup
+
+from capture_pipeline.report.player import Player, classic_three, player_files, three_version
 
 LEVELS = ("rig", "subject")
 #: "blocked" (an input is not available yet) is not in the Page contract but the runner's
@@ -52,6 +55,8 @@ MAX_CELL_METRICS = 4
 SHORT_ID = 12
 
 _TEMPLATES = Path(__file__).with_name("templates")
+_VENDOR = Path(__file__).with_name("vendor")
+_JPEG_SIGNATURE = b"\xff\xd8\xff"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _SAFE = re.compile(r"[^A-Za-z0-9._-]")
 _WINDOWS_RESERVED = {"con", "prn", "aux", "nul", *(f"com{i}" for i in range(1, 10)),
@@ -85,6 +90,24 @@ class Page:
     members: list = field(default_factory=list)
     error: str = ""
     log: str = ""
+    #: the frame scrubber's frames (texture, blend, track, align), or why there is none
+    strip: Strip | None = None
+    strip_error: str = ""
+    #: on a subject's align page: the subject's 4D player
+    player: Player | None = None
+
+
+@dataclass
+class Strip:
+    """A per-frame stage's frames for the scrubber: ``frames`` capture frame numbers,
+    ``images`` one JPEG each, ``series`` key -> {"label", "unit", "values": one number or
+    None per frame}, ``fps`` the capture rate (timecodes)."""
+
+    frames: list[int]
+    fps: float
+    images: list[bytes]
+    series: dict = field(default_factory=dict)
+    caption: str = ""
 
 
 @dataclass
@@ -95,6 +118,11 @@ class Site:
     stages: list[str]
     pages: list[Page]
     workspace: str = ""
+
+    @property
+    def players(self) -> list[Player]:
+        """The subjects' 4D players (carried by their align pages)."""
+        return [p.player for p in self.pages if p.player is not None]
 
 
 # ---------------------------------------------------------------- names and numbers
@@ -204,6 +232,16 @@ def _check_page(p: Page) -> None:
     for key, m in p.metrics.items():
         if m.get("compare", "<=") not in COMPARES:
             raise ValueError(f"{where}: metric {key!r} compare must be one of {COMPARES}")
+    if p.strip is not None:
+        st = p.strip
+        if len(st.images) != len(st.frames) or not st.frames:
+            raise ValueError(f"{where}: strip has {len(st.images)} images for {len(st.frames)} frames")
+        if not all(bytes(i).startswith(_JPEG_SIGNATURE) for i in st.images):
+            raise ValueError(f"{where}: strip images must be JPEG bytes")
+        for key, ser in st.series.items():
+            if len(ser.get("values", [])) != len(st.frames):
+                raise ValueError(f"{where}: strip series {key!r} has {len(ser.get('values', []))} "
+                                 f"values for {len(st.frames)} frames")
 
 
 def _page_path(p: Page) -> str:
@@ -213,6 +251,55 @@ def _page_path(p: Page) -> str:
 
 def _figure_dir(p: Page) -> str:
     return f"{p.level}/{slug(p.owner)}/{slug(p.stage)}"
+
+
+def _frame_path(p: Page, frame: int) -> str:
+    return f"{_figure_dir(p)}/frames/{int(frame):06d}.jpg"
+
+
+def _player_path(owner: str) -> str:
+    return f"subject/{slug(owner)}/player.html"
+
+
+def _player_dir(owner: str) -> str:
+    return f"subject/{slug(owner)}/player"
+
+
+def _thumb(p: Page) -> str | None:
+    """Site-relative path of a page's thumbnail: its strip's middle frame."""
+    if p.strip is None:
+        return None
+    return _frame_path(p, p.strip.frames[len(p.strip.frames) // 2])
+
+
+def _json_script(doc: Any) -> Markup:
+    """JSON safe inside ``<script type="application/json">`` (no ``</script>`` in it)."""
+    return Markup(json.dumps(doc, sort_keys=True, ensure_ascii=False).replace("</", "<\\/"))
+
+
+def timecode(frame: int, fps: float) -> str:
+    """``HH:MM:SS:FF`` of a frame's start (frame k spans [k / fps, (k + 1) / fps)): the
+    whole seconds, then the frames since the first frame starting in that second."""
+    if not fps > 0:
+        raise ValueError(f"timecode: fps must be > 0, got {fps}")
+    frame = int(frame)
+    sec = int(math.floor(frame / fps + 1e-9))
+    ff = frame - int(math.ceil(sec * fps - 1e-9))
+    return f"{sec // 3600:02d}:{sec // 60 % 60:02d}:{sec % 60:02d}:{ff:02d}"
+
+
+def _strip_view(p: Page, page_dir: str) -> dict | None:
+    st = p.strip
+    if st is None:
+        return None
+    doc = {"frames": [int(f) for f in st.frames], "fps": float(st.fps),
+           "images": [_href(_frame_path(p, f), page_dir) for f in st.frames],
+           "series": [{"key": k, "label": v.get("label", k), "unit": v.get("unit", ""),
+                       "values": [None if x is None or not math.isfinite(float(x)) else float(x)
+                                  for x in v["values"]]} for k, v in st.series.items()]}
+    return {"caption": st.caption, "json": _json_script(doc), "first": doc["images"][0],
+            "n": len(st.frames), "frame0": st.frames[0], "time0": timecode(st.frames[0], st.fps),
+            "js": _href("scrubber.js", page_dir)}
 
 
 def _href(target: str, start_dir: str) -> str:
@@ -322,6 +409,8 @@ def _page_context(p: Page, page_path: str, fig_dir: str, root: str | None,
         "css": _href("style.css", page_dir),
         "index": _href(root, page_dir) if root else None,
         "siblings": [dict(s, href=_href(s["path"], page_dir)) for s in siblings],
+        "strip": _strip_view(p, page_dir),
+        "player": None,
     }
 
 
@@ -363,6 +452,13 @@ def _write_figures(p: Page, out_dir: Path, fig_dir: str) -> None:
                 old.unlink()
     for name, data in wanted.items():
         _write(d / name, data)
+    frames = {f"{int(f):06d}.jpg": bytes(i) for f, i in zip(p.strip.frames, p.strip.images)} if p.strip else {}
+    if (d / "frames").is_dir():
+        for old in (d / "frames").glob("*.jpg"):
+            if old.name not in frames:
+                old.unlink()
+    for name, data in frames.items():
+        _write(d / "frames" / name, data)
 
 
 def _copy_css(out_dir: Path) -> None:
@@ -376,7 +472,7 @@ def _ordered_stages(site: Site) -> list[str]:
     return order + extra
 
 
-def _index_context(site: Site, paths: dict[tuple, str]) -> dict:
+def _index_context(site: Site, paths: dict[tuple, str], players: dict[str, str] | None = None) -> dict:
     stages = _ordered_stages(site)
     by_key = {(p.level, p.owner, p.stage): p for p in site.pages}
     grids = []
@@ -408,12 +504,18 @@ def _index_context(site: Site, paths: dict[tuple, str]) -> dict:
                     failures.append({"level": level, "owner": owner, "stage": stage,
                                      "href": href, **m})
                 heads = [m for m in metrics if m["headline"]]
+                thumb = _thumb(p)
                 cells.append({"status": p.status, "href": href, "stage": stage,
+                              "thumb": _href(thumb, "") if thumb else None,
                               "metrics": heads[:MAX_CELL_METRICS],
                               "more": max(0, len(heads) - MAX_CELL_METRICS),
                               "n_failed": len(failed), "error": p.error, "log": p.log,
                               "version": p.version})
-            rows.append({"owner": owner, "cells": cells})
+            own = [by_key.get((level, owner, s)) for s in ("blend", "texture", "align", "track")]
+            thumb = next((_thumb(q) for q in own if q is not None and _thumb(q)), None)
+            player = (players or {}).get(owner) if level == "subject" else None
+            rows.append({"owner": owner, "cells": cells, "thumb": _href(thumb, "") if thumb else None,
+                         "player": _href(player, "") if player else None})
         grids.append({"level": level, "title": "Rigs" if level == "rig" else "Subjects",
                       "stages": cols, "rows": rows})
     shown = [s for s in STATUSES if s != "blocked" or counts[s]]
@@ -462,10 +564,52 @@ def render_site(site: Site, out_dir: Path) -> Path:
         _write(out_dir / path, page_t.render(ctx).encode("utf-8"))
         _write_figures(p, out_dir, _figure_dir(p))
 
+    players = {}
+    for pl in site.players:
+        players[pl.owner] = _write_player(pl, site, out_dir, env, paths)
+    if any(p.strip is not None for p in site.pages):
+        _write(out_dir / "scrubber.js", (_TEMPLATES / "scrubber.js").read_bytes())
     index = out_dir / "index.html"
-    _write(index, env.get_template("index.html").render(_index_context(site, paths)).encode("utf-8"))
+    _write(index, env.get_template("index.html").render(_index_context(site, paths, players)).encode("utf-8"))
     _copy_css(out_dir)
     return index
+
+
+def _write_vendor(out_dir: Path) -> None:
+    """three.js as one classic script, with its licence and version, under ``vendor/three/``."""
+    _write(out_dir / "vendor" / "three" / "three.js", classic_three().encode("utf-8"))
+    for name in ("LICENSE", "VERSION.json"):
+        _write(out_dir / "vendor" / "three" / name, (_VENDOR / "three" / name).read_bytes())
+    _write(out_dir / "player.js", (_TEMPLATES / "player.js").read_bytes())
+
+
+def _write_player(pl: Player, site: Site, out_dir: Path, env, paths: dict) -> str:
+    """A subject's ``player.html`` and its data folder; returns the page's site path."""
+    path, data_dir = _player_path(pl.owner), _player_dir(pl.owner)
+    files, sizes = player_files(pl)
+    d = out_dir / data_dir
+    if d.is_dir():
+        for old in d.iterdir():
+            if old.is_file() and old.name not in files and old.name != "sizes.json":
+                old.unlink()
+    for name, data in files.items():
+        _write(d / name, data)
+    _write(d / "sizes.json", (json.dumps(sizes, indent=2, sort_keys=True) + "\n").encode("utf-8"))
+    _write_vendor(out_dir)
+    page_dir = posixpath.dirname(path)
+    stages = [{"stage": s, "href": _href(paths[("subject", pl.owner, s)], page_dir)}
+              for s in _ordered_stages(site) if ("subject", pl.owner, s) in paths]
+    ctx = {"pl": pl, "site_title": site.title, "workspace": site.workspace,
+           "css": _href("style.css", page_dir), "index": _href("index.html", page_dir),
+           "three": _href("vendor/three/three.js", page_dir), "js": _href("player.js", page_dir),
+           "licence": _href("vendor/three/LICENSE", page_dir), "three_version": three_version(),
+           "meta": _href(f"{data_dir}/meta.js", page_dir), "audio": _href(f"{data_dir}/audio.wav", page_dir)
+           if pl.audio else None, "base": _href(data_dir, page_dir) + "/", "stages": stages,
+           "sizes": {k: fmt_size(v) if k not in ("n_frames", "fps", "n_vertices") else fmt(v)
+                     for k, v in sizes.items()},
+           "duration": fmt(pl.n_frames / pl.fps), "last_frame": pl.first_frame + pl.n_frames - 1}
+    _write(out_dir / path, env.get_template("player.html").render(ctx).encode("utf-8"))
+    return path
 
 
 def render_single(page: Page, out_dir: Path) -> Path:
@@ -495,4 +639,21 @@ def page_files(site: Site) -> Iterable[str]:
     for p in site.pages:
         out.add(_page_path(p))
         out.update(f"{_figure_dir(p)}/{slug(k)}.png" for k in p.figures)
+        if p.strip is not None:
+            out.add("scrubber.js")
+            out.update(_frame_path(p, f) for f in p.strip.frames)
+    for pl in site.players:
+        out.update({_player_path(pl.owner), "player.js", "vendor/three/three.js", "vendor/three/LICENSE",
+                    "vendor/three/VERSION.json", f"{_player_dir(pl.owner)}/sizes.json"})
+        out.update(f"{_player_dir(pl.owner)}/{n}" for n in player_files(pl)[0])
     return sorted(out)
+
+
+def player_sizes(out_dir: Path, owner: str) -> dict:
+    """The sizes :func:`render_site` measured for a subject's player (``sizes.json``)."""
+    return json.loads((Path(out_dir) / _player_dir(owner) / "sizes.json").read_text("utf-8"))
+
+
+def player_page(out_dir: Path, owner: str) -> Path:
+    """Where :func:`render_site` wrote a subject's player page."""
+    return Path(out_dir) / _player_path(owner)

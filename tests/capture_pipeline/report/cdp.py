@@ -61,7 +61,10 @@ class Browser:
              "--remote-debugging-port=0", f"--user-data-dir={profile}", "--no-first-run",
              "--no-default-browser-check", "--disable-background-networking",
              "--disable-component-update", "--disable-sync", "--disable-extensions",
-             "--mute-audio", "about:blank"],
+             "--mute-audio", "--autoplay-policy=no-user-gesture-required",
+             # WebGL on the CPU (the 4D player): SwiftShader, which Chromium no longer
+             # falls back to unasked
+             "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "about:blank"],
             stdin=subprocess.DEVNULL, stdout=self._log_fh, stderr=subprocess.STDOUT)
         port_file = profile / "DevToolsActivePort"
         deadline = time.monotonic() + timeout
@@ -86,11 +89,18 @@ class Browser:
                 self.proc.wait()
         self._log_fh.close()
 
-    def check(self, url: str) -> dict:
-        """Load ``url`` in a fresh tab; return ``{"problems": [...], "probe": {...}, "requests": [...]}``."""
-        return asyncio.run(asyncio.wait_for(self._check(url), self.timeout))
+    def check(self, url: str, steps: list | None = None, viewport: tuple[int, int] | None = None) -> dict:
+        """Load ``url`` in a fresh tab; return ``{"problems": [...], "probe": {...}, "requests": [...],
+        "steps": [...]}``.
 
-    async def _check(self, url: str) -> dict:
+        ``steps`` run after the load event, in order, each giving one entry of ``"steps"``:
+        ``("eval", js)`` the value of an expression (promises awaited), ``("key", name)`` a
+        key press (``"ArrowRight"``, ``"ArrowLeft"``, ``" "``) through the input pipeline,
+        ``("click", x, y)`` a left click at CSS pixels, ``("screenshot",)`` PNG bytes of the
+        viewport (``viewport``: its (width, height), default the browser's)."""
+        return asyncio.run(asyncio.wait_for(self._check(url, steps or [], viewport), self.timeout))
+
+    async def _check(self, url: str, steps: list, viewport) -> dict:
         from tornado.websocket import websocket_connect
 
         conn = await websocket_connect(self.ws_url, max_message_size=64 << 20)
@@ -142,6 +152,10 @@ class Browser:
                                   {"targetId": target, "flatten": True}))["sessionId"]
             for domain in ("Page", "Runtime", "Log", "Network"):
                 await call(f"{domain}.enable", session=session)
+            if viewport:
+                await call("Emulation.setDeviceMetricsOverride",
+                           {"width": viewport[0], "height": viewport[1], "deviceScaleFactor": 1,
+                            "mobile": False}, session=session)
             events.clear()  # about:blank noise
             nav = await call("Page.navigate", {"url": url}, session=session)
             problems = []
@@ -152,6 +166,9 @@ class Browser:
             res = await call("Runtime.evaluate", {"expression": _PROBE, "returnByValue": True},
                              session=session)
             probe = json.loads(res["result"]["value"])
+            done = []
+            for step in steps:
+                done.append(await _step(call, session, step))
         finally:
             await call("Target.closeTarget", {"targetId": target})
             conn.close()
@@ -179,4 +196,35 @@ class Browser:
                     problems.append(f"non-local request: {req_url}")
         for src in probe["broken"]:
             problems.append(f"broken image: {src}")
-        return {"problems": problems, "probe": probe, "requests": requests}
+        return {"problems": problems, "probe": probe, "requests": requests, "steps": done}
+
+
+_KEYS = {"ArrowRight": ("ArrowRight", 39), "ArrowLeft": ("ArrowLeft", 37), " ": ("Space", 32)}
+
+
+async def _step(call, session: str, step: tuple):
+    kind = step[0]
+    if kind == "eval":
+        res = await call("Runtime.evaluate", {"expression": step[1], "returnByValue": True,
+                                              "awaitPromise": True}, session=session)
+        if "exceptionDetails" in res:
+            d = res["exceptionDetails"]
+            raise RuntimeError(f"step {step[1][:80]!r}: {d.get('exception', {}).get('description') or d.get('text')}")
+        return res["result"].get("value")
+    if kind == "key":
+        code, vk = _KEYS[step[1]]
+        for t in ("keyDown", "keyUp"):
+            await call("Input.dispatchKeyEvent", {"type": t, "key": step[1], "code": code,
+                                                  "windowsVirtualKeyCode": vk}, session=session)
+        return None
+    if kind == "click":
+        for t in ("mousePressed", "mouseReleased"):
+            await call("Input.dispatchMouseEvent", {"type": t, "x": step[1], "y": step[2],
+                                                    "button": "left", "clickCount": 1}, session=session)
+        return None
+    if kind == "screenshot":
+        import base64
+
+        res = await call("Page.captureScreenshot", {"format": "png"}, session=session)
+        return base64.b64decode(res["data"])
+    raise ValueError(f"unknown browser step {kind!r}")
