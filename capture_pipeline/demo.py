@@ -92,6 +92,10 @@ def main(argv: list[str] | None = None) -> int:
         return exc.exit_code
     stages = registry.all_stages()
     pages = pages_from_status(runner.store, states, {n: s.version for n, s in stages.items()})
+    from capture_pipeline.report.sequences import add_players, add_strips
+
+    add_strips(runner.store, pages)      # the frame scrubbers of texture, blend, track, align
+    add_players(runner.store, pages)     # each subject's 4D player
     order = [n for n in stages if any(s.node.stage == n for s in states)]
     index = render_site(Site(title="capture-pipeline demo", stages=order, pages=pages,
                              workspace=str(out)), ws.report_dir)

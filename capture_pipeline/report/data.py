@@ -64,17 +64,13 @@ def page_for(store: Store, level: str, owner: str, stage: str, status: str,
     return page
 
 
-def pages_from_status(store: Store, states: list[NodeState], versions: dict[str, str], frames: bool = True):
-    """One page per node; with ``frames`` the per-frame stages' scrubbers and each
-    subject's 4D player too (:mod:`capture_pipeline.report.sequences`)."""
+def pages_from_status(store: Store, states: list[NodeState], versions: dict[str, str]):
+    """One page per node.  The scrubbers and players are added by
+    :func:`capture_pipeline.report.sequences.add_strips` / ``add_players`` (they draw with
+    the maths packages, which the engine's CLI, importing this module, may not reach)."""
     pages = [page_for(store, s.node.level, s.node.owner, s.node.stage, s.status,
                       s.artifact_id, versions.get(s.node.stage, ""), getattr(s, "error", "")) for s in states]
     for p, s in zip(pages, states):
         if s.status == "failed":  # a stage_error in the event log: say where
             p.log = getattr(s, "log", "")
-    if frames:
-        from capture_pipeline.report.sequences import add_players, add_strips
-
-        add_strips(store, pages)
-        add_players(store, pages)
     return pages

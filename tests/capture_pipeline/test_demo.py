@@ -19,6 +19,11 @@ SMALL = ["--frames", "2", "--scale", "0.125", "--cameras", "24", "--texture-reso
          "--executor", "serial"]
 
 
+#: resolves with the player's state once its first frame is drawn with its texture
+TEXTURED = ("cpPlayer.ready.then(() => new Promise(r => { const w = () => cpPlayer.state().texFrame >= 0 "
+            "? r(cpPlayer.state()) : setTimeout(w, 20); w(); }))")
+
+
 def _demo(out):
     return subprocess.run([sys.executable, "-m", "capture_pipeline.demo", "--out", str(out), *SMALL],
                           cwd=ROOT, capture_output=True, text=True, timeout=900)
@@ -30,6 +35,10 @@ def test_demo_runs_every_stage_and_reports(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     index = ws / "reports" / "index.html"
     assert p.stdout.strip().splitlines()[-1] == f"[demo] report: {index}"
+    # the players' paths beside the index's, with their data size and the one-minute projection
+    for subj in ("subj01", "subj01_tracked"):
+        player = ws / "reports" / "subject" / subj / "player.html"
+        assert player.is_file() and f"[demo] 4D player {subj}: {player} (" in p.stdout
     # every stage the demo workspace feeds: the rig from its session, the subject from its
     # capture and external meshes (import_rig needs a rig_dir, which the demo has not)
     events = [json.loads(line) for line in (ws / "logs" / "events.jsonl").read_text().splitlines()]
@@ -66,6 +75,10 @@ def test_demo_runs_every_stage_and_reports(tmp_path):
             for page in sorted((ws / "reports").rglob("*.html")):
                 r = b.check(page.as_uri())
                 assert r["problems"] == [], (page.name, r["problems"])
+            # the tracked subject's player draws its first frame (the ground truth beside it)
+            r = b.check((ws / "reports" / "subject" / "subj01_tracked" / "player.html").as_uri(),
+                        steps=[("eval", TEXTURED)])
+            assert r["problems"] == [] and r["steps"][0]["index"] == 0 and r["steps"][0]["texFrame"] >= 0
         finally:
             b.close()
 

@@ -234,22 +234,24 @@
       else { pause(); i = b; }
     }
     show(i);
-    requestAnimationFrame(tick);
   }
   function play() {
     if (!st.meta || st.playing) return;
     const [a, b] = loopRange();
     if (st.want < a || st.want >= b) seek(a); else seek(st.want);
     st.playing = true;
+    // half-frame timer, not requestAnimationFrame: a hidden or busy page throttles frames
+    // to a few a second, and the shown frame would fall behind the audio
+    st.timer = setInterval(tick, 500 / st.meta.fps);
     $('pl-play').textContent = 'pause';
     if (st.audioOk) {
       const p = audio.play();
       if (p) p.catch(() => { st.audioOk = false; st.clockIndex = st.want; st.clock0 = performance.now(); });
     }
-    requestAnimationFrame(tick);
   }
   function pause() {
     st.playing = false;
+    clearInterval(st.timer);
     $('pl-play').textContent = 'play';
     if (audio) audio.pause();
   }
