@@ -97,6 +97,10 @@ def main(argv: list[str] | None = None) -> int:
         return exc.exit_code
     stages = registry.all_stages()
     pages = pages_from_status(runner.store, states, {n: s.version for n, s in stages.items()})
+    from capture_pipeline.report.sequences import add_players, add_strips
+
+    add_strips(runner.store, pages)      # the frame scrubbers of texture, blend, track, align
+    add_players(runner.store, pages)     # each subject's 4D player
     order = [n for n in stages if any(s.node.stage == n for s in states)]
     index = render_site(Site(title="capture-pipeline demo", stages=order, pages=pages,
                              workspace=str(out)), ws.report_dir)
@@ -114,6 +118,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[demo] texture from {src}: "
                   + (f"PSNR {psnr:.2f} dB against the true texture" if psnr is not None else "no ground truth"))
     print(f"[demo] synthetic capture QA: {data / 'qa' / 'index.html'}")
+    from capture_pipeline.report.html import fmt_size, player_page, player_sizes
+
+    for subj in ("subj01", "subj01_tracked"):
+        if player_page(ws.report_dir, subj).is_file():
+            z = player_sizes(ws.report_dir, subj)
+            print(f"[demo] 4D player {subj}: {player_page(ws.report_dir, subj)} ({fmt_size(z['total'])} for "
+                  f"{z['n_frames']} frames; a one-minute subject at 60 FPS: {fmt_size(z['projected_minute_60fps'])})")
     aid = runner.store.get_ref(f"dataset/{ws.dataset.id}/export")
     if aid:
         import shutil
