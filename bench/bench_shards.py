@@ -14,17 +14,20 @@ uncompressed, so their content does not change the bytes).  Bytes/s of speech = 
 bytes in a shard / 3.33 s.
 
 Read speed: for three payloads (audio + offsets; + textures 256; + textures 512) N windows
-are packed into shards of about N/2 windows each in a temporary folder, and read once
-through ``DataLoader(WindowDataset(folder, shuffle_buffer=4), batch_size=None,
-num_workers=2)``, decoding every member (first window's latency included: workers start
-cold).  Also timed: encoding a window (what the export stage pays) and the texture PNGs at
-libdeflate levels 6 and 9 (the level shards.PNG_LEVEL picks).
+are packed into two shards in a temporary folder and read through
+``DataLoader(WindowDataset(folder, shuffle_buffer=4), batch_size=None, num_workers=2,
+persistent_workers=True)``, decoding every member, for two epochs: the first (``_cold``)
+starts the workers, the second is the figure reported.  The shards were just written, so
+they come from the page cache (disk and network speed are not measured).  Also timed:
+encoding a window (what the export stage pays) and the texture PNGs at libdeflate levels 6
+and 9 (the level shards.PNG_LEVEL picks).
 
 Writes bench/results/shards.json.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
 import time
@@ -140,23 +143,29 @@ def read_speed(name: str, n: int) -> dict:
             total += len(data)
         write_s = time.perf_counter() - t0
         ds = WindowDataset(folder, seed=0, shuffle_buffer=4)
-        t0 = time.perf_counter()
-        count, checksum = 0, 0.0
-        for w in DataLoader(ds, batch_size=None, num_workers=2):
-            count += 1
-            checksum += float(w["audio"][0])
-            assert w["offsets"].shape == (T, V, 3) and w["offsets"].dtype == torch.float32
-        read_s = time.perf_counter() - t0
-        assert count == n
+        loader = DataLoader(ds, batch_size=None, num_workers=2, persistent_workers=True)
+        read_s = []
+        for _epoch in range(2):  # the first starts the workers (and loads the compiled PNG unfilter)
+            t0 = time.perf_counter()
+            count = 0
+            for w in loader:
+                count += 1
+                assert w["offsets"].shape == (T, V, 3) and w["offsets"].dtype == torch.float32
+            read_s.append(time.perf_counter() - t0)
+            assert count == n
+        del loader
     finally:
         shutil.rmtree(folder)
+    warm = read_s[1]
     return {"windows": n, "shards": len(ds.shards), "shard_bytes_total": total, "pack_and_write_s": round(write_s, 2),
-            "read_s": round(read_s, 2), "windows_per_s": round(n / read_s, 2),
-            "mb_per_s": round(total / read_s / 1e6, 1), "speech_s_per_s": round(n * SPEECH_S / read_s, 1)}
+            "read_s_cold": round(read_s[0], 2), "read_s": round(warm, 2), "windows_per_s": round(n / warm, 2),
+            "windows_per_s_cold": round(n / read_s[0], 2), "mb_per_s": round(total / warm / 1e6, 1),
+            "speech_s_per_s": round(n * SPEECH_S / warm, 1)}
 
 
 def main() -> None:
     t_all = time.perf_counter()
+    load = os.getloadavg()  # the machine is shared: a busy one reads slower
     result = {
         "input": {"fps": FPS, "sample_rate": SR, "prev": PREV, "window": WINDOW, "frames": T, "vertices": V,
                   "speech_s_per_window": round(SPEECH_S, 3), "dataloader_workers": 2},
@@ -165,6 +174,7 @@ def main() -> None:
         "read": {name: read_speed(name, n) for name, n in READ.items()},
     }
     result["seconds"] = round(time.perf_counter() - t_all, 1)
+    result["load_average_1min"] = {"start": round(load[0], 2), "end": round(os.getloadavg()[0], 2)}
     result["peak_rss_mib"] = round(peak_rss_mib(), 1)
     result["peak_rss_mib_workers"] = round(peak_rss_mib(children=True), 1)
     write("shards", result)

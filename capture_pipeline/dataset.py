@@ -53,6 +53,8 @@ class WindowDataset(IterableDataset):
                  shuffle_shards: bool = True, fields: Iterable[str] | None = None, rank: int | None = None,
                  world_size: int | None = None, storage_options: dict | None = None):
         super().__init__()
+        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+            raise ConfigError(f"seed: expected an integer >= 0, got {seed!r}")
         self.url = os.fspath(url).rstrip("/")
         self.seed, self.epoch = int(seed), int(epoch)
         if shuffle_buffer < 0:
@@ -101,9 +103,17 @@ class WindowDataset(IterableDataset):
         """The epoch whose shard order and shuffle the next iterator uses."""
         self.epoch = int(epoch)
 
-    def __len__(self) -> int:
-        """Samples in all shards (one epoch across every rank and worker)."""
+    @property
+    def num_samples(self) -> int:
+        """Windows in all shards (one epoch across every rank and worker)."""
         return int(self.index["samples"])
+
+    def rank_count(self, rank: int, world_size: int, num_workers: int) -> int:
+        """Windows rank ``rank`` of ``world_size`` reads this epoch with ``num_workers``
+        DataLoader workers (0: in-process): ranks' counts can differ (module docstring),
+        so a trainer needing equal steps per rank can take the minimum over ranks."""
+        nw = max(int(num_workers), 1)
+        return sum(n for w in range(nw) for _, _, n in self.assignment(rank * nw + w, world_size * nw))
 
     def _world(self) -> tuple[int, int]:
         if self.world_size is not None:

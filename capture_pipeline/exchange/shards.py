@@ -54,7 +54,7 @@ FORMAT_VERSION = 1
 INDEX_NAME = "index.json"
 #: the payloads a window can carry (besides its JSON), in member order
 FIELDS = ("audio", "offsets", "motion", "textures")
-#: libdeflate level of the texture PNGs: level 9 takes 3.3x the time for at most 1.4% fewer
+#: libdeflate level of the texture PNGs: level 9 took 3.3-4.6x the time for at most 1.4% fewer
 #: bytes (the template albedo + noise at 256 and 512: bench/results/shards.json, png_levels)
 PNG_LEVEL = 6
 TEXTURE_FORMATS = ("png", "npy")

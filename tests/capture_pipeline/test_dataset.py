@@ -119,7 +119,9 @@ def test_every_sample_exactly_once(export, world, workers):
     got = []
     for rank in range(world):
         ds = WindowDataset(export, seed=7, shuffle_buffer=3, fields=["audio"], rank=rank, world_size=world)
-        got += _keys(ds, workers)
+        keys = _keys(ds, workers)
+        assert len(keys) == ds.rank_count(rank, world, workers)
+        got += keys
     counts = collections.Counter(got)
     assert sorted(counts) == ALL_KEYS and set(counts.values()) == {1}
     consumers = world * max(workers, 1)
