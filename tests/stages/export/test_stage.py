@@ -19,13 +19,14 @@ import soundfile as sf
 
 pytestmark = pytest.mark.slow
 
-#: Small takes: 2.5 s at 60 FPS, 4 cameras at 1/16 scale, 128-texel textures.
+#: Small takes: 2.5 s at 60 FPS, 4 cameras at 1/16 scale; textures at the texture stage's
+#: smallest, 512, exported at 128.
 SYNTH = dict(frames=150, scale=0.0625, cameras=4, texture_size=256, session=False)
 SEEDS = {"sa": 11, "sb": 12, "sc": 13}
 EXPORT = {"min_frames": 60, "test_b": ["sc"], "texture_size": 128, "motion_size": 256,
           "window": 20, "prev": 5, "shard_texture_size": 32, "shard_bytes": 2_000_000,
           "shard_payload": ["offsets", "textures"]}
-STAGES = {"texture": {"resolution": 128, "geometry_resolution": 256}, "export": EXPORT}
+STAGES = {"texture": {"resolution": 512, "geometry_resolution": 256}, "export": EXPORT}
 N30 = 75  # 150 capture frames at 30 FPS
 
 
@@ -48,12 +49,15 @@ def _workspace(root: Path, caps: dict[str, Path], stages=STAGES) -> Path:
 
 
 def _cli(*args):
-    from typer.testing import CliRunner
+    """`capture-pipeline ARGS` in a subprocess (the CLI's one error handler included)."""
+    import subprocess
+    import sys
 
-    from capture_pipeline.cli import app
+    from tests.conftest import ROOT
 
-    r = CliRunner().invoke(app, list(args))
-    return r.exit_code, r.output
+    p = subprocess.run([sys.executable, "-m", "capture_pipeline.cli", *map(str, args)], capture_output=True,
+                       text=True, cwd=ROOT, timeout=1200, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    return p.returncode, p.stdout + p.stderr
 
 
 @pytest.fixture(scope="module")
