@@ -9,7 +9,7 @@ SUBJECT  ?=
 SYSDEPS      := libusb-1.0-0
 SYSDEPS_TEST := libusb-1.0-0 espeak-ng chromium chromium-driver
 
-.PHONY: setup sysdeps sysdeps-test demo lint test test-fast bench subject report clean distclean
+.PHONY: setup sysdeps sysdeps-test demo lint test test-fast bench subject export report clean distclean
 
 setup: $(STAMP) sysdeps
 
@@ -56,6 +56,12 @@ bench: setup
 subject: setup
 	@test -n "$(SUBJECT)" || (echo "usage: make subject SUBJECT=<id> [WORKSPACE=dir]" >&2; exit 2)
 	$(BIN)/capture-pipeline run --workspace $(WORKSPACE) --subject $(SUBJECT)
+	$(BIN)/capture-pipeline report --workspace $(WORKSPACE)
+
+# every subject of the workspace (what is missing) and the dataset's training package in
+# $(WORKSPACE)/export (docs/export.md)
+export: setup
+	$(BIN)/capture-pipeline export --workspace $(WORKSPACE)
 	$(BIN)/capture-pipeline report --workspace $(WORKSPACE)
 
 report: setup
