@@ -63,8 +63,14 @@ def report(res, inputs, cfg, plans, splits, surface, gmin, gmax, chunks, subject
         fig, ax = plt.subplots(1, 2, figsize=(8, 4.2))
         ax[0].imshow(cur)
         ax[0].set_title(f"texture {f}", fontsize=9)
-        im = ax[1].imshow(w if w.ndim == 2 else w.mean(axis=2), cmap="coolwarm", vmin=-1, vmax=1)
-        ax[1].set_title("wrinkle map (sigmoid(f / f0) - 0.5) * 2", fontsize=9)
+        # f = f0 gives 2 sigmoid(1) - 1 = 0.462: the colours diverge from there (brighter / darker
+        # than frame 000001)
+        from matplotlib.colors import TwoSlopeNorm
+
+        neutral = float(2 / (1 + np.exp(-1.0)) - 1)
+        im = ax[1].imshow(w if w.ndim == 2 else w.mean(axis=2), cmap="coolwarm",
+                          norm=TwoSlopeNorm(vcenter=neutral, vmin=0.0, vmax=1.0))
+        ax[1].set_title(f"wrinkle map (sigmoid(f / f0) - 0.5) * 2 (unchanged = {neutral:.3f})", fontsize=9)
         for a in ax:
             a.axis("off")
         fig.colorbar(im, ax=ax[1], fraction=0.046)
