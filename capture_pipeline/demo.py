@@ -52,14 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
 
-    from capture_pipeline.engine import registry
     from capture_pipeline.engine import workspace as wsmod
     from capture_pipeline.engine.events import EventLog
     from capture_pipeline.engine.executors import make_executor
     from capture_pipeline.engine.runner import Runner
     from capture_pipeline.errors import PipelineError
-    from capture_pipeline.report.data import pages_from_status
-    from capture_pipeline.report.html import Site, render_site
     from fixtures.assets import speech_wav
     from fixtures.cache import cached_synth
 
@@ -91,19 +88,12 @@ def main(argv: list[str] | None = None) -> int:
             done.update(runner.run(until="export"))
         finally:
             ex.close()
-        states = runner.status()
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code
-    stages = registry.all_stages()
-    pages = pages_from_status(runner.store, states, {n: s.version for n, s in stages.items()})
-    from capture_pipeline.report.sequences import add_players, add_strips
+    from capture_pipeline.report.command import write_report
 
-    add_strips(runner.store, pages)      # the frame scrubbers of texture, blend, track, align
-    add_players(runner.store, pages)     # each subject's 4D player
-    order = [n for n in stages if any(s.node.stage == n for s in states)]
-    index = render_site(Site(title="capture-pipeline demo", stages=order, pages=pages,
-                             workspace=str(out)), ws.report_dir)
+    index = write_report(runner, title="capture-pipeline demo")
     evs = runner.events.events
     computed = sorted(e["node"] for e in evs if e["event"] == "stage_end")
     cached = sorted(e["node"] for e in evs if e["event"] == "cache_hit")

@@ -180,23 +180,6 @@ def status(workspace: Path = typer.Option(..., "--workspace", "-w"),
     Console(width=120).print(t)
 
 
-@app.command()
-def report(workspace: Path = typer.Option(..., "--workspace", "-w"),
-           out: Optional[Path] = typer.Option(None, help="output folder (default <workspace>/reports)")):
-    """Render the static HTML report (index + one page per stage per rig/subject)."""
-    from capture_pipeline.report.data import pages_from_status
-    from capture_pipeline.report.html import Site, render_site
-
-    r = _runner(workspace, "serial", 1, None, progress=False)
-    states = r.status()
-    versions = {n: s.version for n, s in r.stages.items()}
-    pages = pages_from_status(r.store, states, versions)
-    order = [n for n in r.stages if any(s.node.stage == n for s in states)]
-    index = render_site(Site(title=f"capture-pipeline report: {r.ws.root.name}", stages=order,
-                             pages=pages, workspace=str(r.ws.root)), out or r.ws.report_dir)
-    _echo(str(index))
-
-
 # ------------------------------------------------------------------ store commands
 @app.command()
 def show(ref: str = typer.Argument(..., help="ref name (subject/<id>/<stage>) or artifact id"),
