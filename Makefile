@@ -9,7 +9,7 @@ SUBJECT  ?=
 SYSDEPS      := libusb-1.0-0
 SYSDEPS_TEST := libusb-1.0-0 espeak-ng chromium chromium-driver
 
-.PHONY: setup sysdeps sysdeps-test demo lint test test-fast bench subject export report clean distclean
+.PHONY: setup sysdeps sysdeps-test demo lint test test-fast bench subject export export-demo report clean distclean
 
 setup: $(STAMP) sysdeps
 
@@ -64,11 +64,16 @@ export: setup
 	$(BIN)/capture-pipeline export --workspace $(WORKSPACE)
 	$(BIN)/capture-pipeline report --workspace $(WORKSPACE)
 
+# a synthetic dataset (3 subjects x 620 frames at 1/8 scale, the true meshes) exported with the
+# default rules into demo_dataset/export (renders once, cached by content)
+export-demo: setup sysdeps-test
+	$(BIN)/python -m capture_pipeline.demo --dataset 3 --out demo_dataset
+
 report: setup
 	$(BIN)/capture-pipeline report --workspace $(WORKSPACE)
 
 clean:
-	rm -rf demo .cache build bench/results/*.json .pytest_cache
+	rm -rf demo demo_dataset .cache build bench/results/*.json .pytest_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 
 distclean: clean

@@ -40,6 +40,68 @@ def _progress_lines(every_s: float = 5.0):
     return report
 
 
+#: ``--dataset N``: N synthetic subjects long enough for TexTalker's rules (620 capture frames
+#: = 310 at 30 FPS, over min_frames = 301) at 1/8 scale; 6 cameras keep the render near
+#: 0.5 s a frame on two cores; the last subject is Test-B.
+DATASET_SYNTH = dict(frames=620, scale=0.125, cameras=6, texture_size=512, session=False)
+DATASET_STAGES = {"texture": {"resolution": 512, "geometry_resolution": 512}}
+
+
+def dataset_demo(n: int, out: Path, frames: int, cameras: int, executor: str) -> int:
+    """`make export-demo`: ``n`` synthetic subjects (seeds 101..), their true meshes textured,
+    blended and aligned, exported with the default rules; prints where the package and the
+    report are, the package's size and the time each part took."""
+    import shutil
+    import time
+
+    from capture_pipeline.engine import workspace as wsmod
+    from capture_pipeline.engine.events import EventLog
+    from capture_pipeline.engine.executors import make_executor
+    from capture_pipeline.engine.runner import Runner
+    from capture_pipeline.errors import PipelineError
+    from capture_pipeline.report.command import write_report
+    from capture_pipeline.store.checkout import checkout
+    from fixtures.cache import cached_synth
+
+    t0 = time.perf_counter()
+    ids = [f"ID{k + 1:03d}" for k in range(n)]
+    caps = {}
+    for k, sid in enumerate(ids):
+        params = dict(DATASET_SYNTH, frames=frames, cameras=cameras, seed=101 + k)
+        print(f"[export-demo] {sid}: synthetic capture {params} (cached by content)")
+        caps[sid] = cached_synth(progress=_progress_lines(), **params)
+    t_render = time.perf_counter() - t0
+    out = out.absolute()
+    wsmod.init(out, rigs={f"rig_{sid}": {"rig_dir": str(c / "gt" / "rig.json")} for sid, c in caps.items()},
+               subjects={sid: {"capture": str(c / "capture"), "rig": f"rig_{sid}", "meshes": str(c / "gt" / "meshes")}
+                         for sid, c in caps.items()},
+               stages={**DATASET_STAGES, "export": {"test_b": [ids[-1]]} if n > 1 else {}}, force=True)
+    try:
+        ws = wsmod.load(out)
+        ex = make_executor(executor)
+        runner = Runner(ws, executor=ex, events=EventLog(ws.log_dir / "events.jsonl"))
+        try:
+            t1 = time.perf_counter()
+            runner.run(until="export")
+            t_run = time.perf_counter() - t1
+        finally:
+            ex.close()
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    ref = f"dataset/{ws.dataset.id}/export"
+    shutil.rmtree(out / "export", ignore_errors=True)
+    files = checkout(runner.store.view(runner.store.get_ref(ref)), out / "export", label=ref)
+    index = write_report(runner, title="capture-pipeline export demo")
+    size = sum(p.stat().st_size for p in (out / "export").rglob("*") if p.is_file())
+    print(f"[export-demo] {n} subjects x {frames} capture frames: render {t_render:.0f} s, "
+          f"stages {t_run:.0f} s; package {len(files)} files, {size / 1e9:.2f} GB")
+    for sub in ("textalker", "vocaset", "shards"):
+        print(f"[export-demo] {sub}: {out / 'export' / sub}")
+    print(f"[export-demo] report: {index}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="capture_pipeline.demo", description=__doc__)
     ap.add_argument("--out", default="demo", help="workspace folder to create (default: demo)")
@@ -49,8 +111,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--texture-resolution", type=int,
                     default=DEMO_STAGES["texture"]["resolution"], help="texture stage output size")
     ap.add_argument("--executor", default="process")
+    ap.add_argument("--dataset", type=int, default=0,
+                    help="instead: N subjects of 620 frames each, exported (make export-demo)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
+    if args.dataset:
+        frames = args.frames if args.frames != DEMO_SYNTH["frames"] else DATASET_SYNTH["frames"]
+        cams = args.cameras if args.cameras != DEMO_SYNTH["cameras"] else DATASET_SYNTH["cameras"]
+        return dataset_demo(args.dataset, Path(args.out), frames, cams, args.executor)
 
     from capture_pipeline.engine import workspace as wsmod
     from capture_pipeline.engine.events import EventLog
