@@ -34,6 +34,11 @@ def report(res, inputs, cfg, plans, splits, surface, gmin, gmax, chunks, subject
                             "video_s": s["video_s"], "audio_s": s["audio_s"],
                             "audio_minus_video_s": round(s["audio_s"] - s["video_s"], 4)} for s in subjects],
               caption="subjects exported (TexTalker roots, frames at the export fps, audio from frame 000001)")
+    n = {p.sid: p.n for p in plans}
+    res.table("splits", [{"split": k, "ids": ", ".join(getattr(splits, k)) or "-",
+                          "frames": int(sum(n[s] for s in getattr(splits, k)))}
+                         for k in ("train", "val", "test_b", "test_a")],
+              caption="splits (test_a: the last ten training IDs, tested on the second half of their speech)")
     res.table("motion_range", [{"axis": a, "gmin_mm": round(float(gmin[i]), 5), "gmax_mm": round(float(gmax[i]), 5)}
                                for i, a in enumerate("xyz")],
               caption="dataset-wide range of the offsets from 000001 (frames 2..N, all IDs): "
