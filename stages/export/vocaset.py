@@ -167,7 +167,8 @@ def write_vocaset(res, inputs, cfg, plans, splits, template, surface) -> dict:
     for p in plans:
         check_subject_name(p.sid)
         ms = MeshSequence(meshes[p.sid])
-        n60 = p.n * p.step  # capture frames from the reference on (60 FPS captures)
+        # capture frames from the reference on (60 FPS captures), as far as the meshes go
+        n60 = min(p.n * p.step, ms.first_frame + ms.n_frames - p.start)
         if p.capture_fps != VOCASET_FPS:
             raise InputError(f"vocaset: subject '{p.sid}': capture at {p.capture_fps} FPS, VOCASET "
                              f"is {VOCASET_FPS} FPS")
