@@ -32,8 +32,11 @@ def report(res, inputs, cfg, plans, splits, surface, gmin, gmax, chunks, subject
                             "style_code": "" if s["style_code"] is None else s["style_code"],
                             "frames": s["frames"], "reference_capture_frame": s["reference_capture_frame"],
                             "video_s": s["video_s"], "audio_s": s["audio_s"],
-                            "audio_minus_video_s": round(s["audio_s"] - s["video_s"], 4)} for s in subjects],
-              caption="subjects exported (TexTalker roots, frames at the export fps, audio from frame 000001)")
+                            "audio_minus_video_s": round(s["audio_s"] - s["video_s"], 4),
+                            "vocaset_sentences": s.get("sentences", ""),
+                            "sentences_dropped": s.get("sentences_dropped", "")} for s in subjects],
+              caption="subjects exported (TexTalker roots, frames at the export fps, audio from frame 000001; "
+                      "VOCASET sentences, and those past 40 that FaceFormer's splits would never read)")
     n = {p.sid: p.n for p in plans}
     res.table("splits", [{"split": k, "ids": ", ".join(getattr(splits, k)) or "-",
                           "frames": int(sum(n[s] for s in getattr(splits, k)))}

@@ -263,6 +263,9 @@ def finalize(inputs, cfg: Config, chunks: list) -> Result:
 
         split_doc["vocaset"] = write_vocaset(res, inputs, cfg, ps, splits, t, surface)
         res.json("vocaset/splits.json", split_doc["vocaset"])
+        for s in subjects:
+            s["sentences"] = len(split_doc["vocaset"]["sentences"][s["id"]])
+            s["sentences_dropped"] = len(split_doc["vocaset"]["dropped"][s["id"]])
     if cfg.shards:
         from stages.export.windows import write_shards
 
