@@ -3,9 +3,11 @@
 Arrays are ``(H, W, C)`` with C in {1, 3, 4} (a ``(H, W)`` array is one channel), row 0
 at the top, channels in standard RGB(A) order (OpenCV's BGR order is handled here and
 never leaks out).  PNG/JPEG hold ``uint8``/``uint16`` values; EXR holds linear float
-values, read back as ``float32``.  EXR files are written (with the OpenEXR bindings, in
-memory) tiled 64x64 with ZIP compression and only the required header attributes (no
-``DateTime``), so equal arrays give equal bytes.  Codes are turned into linear values by
+values, read back as ``float32``.  EXR files are written in memory by
+:mod:`capture_pipeline.exchange.exr` (libdeflate on a few threads), tiled 64x64 (or
+scanline) with ZIP compression and only the required header attributes (no
+``DateTime``), so equal arrays give equal bytes; ZIP / ZIPS / uncompressed files are read
+by it too, any other EXR by the OpenEXR bindings.  Codes are turned into linear values by
 :mod:`capture_pipeline.imaging.colour` (transfer functions), not here.
 """
 
@@ -96,9 +98,10 @@ def write_jpeg(path: PathLike, arr: np.ndarray, quality: int = 95) -> bytes:
 
 
 # ---------------------------------------------------------------- EXR
-# Through the OpenEXR python bindings (v3 API: ``OpenEXR.File(header, channels)``), in
-# memory (BytesIO): no temporary files.  (OpenImageIO, used before, is a nanobind
-# module that reports "nanobind: leaked N instances" at interpreter exit.)
+# Written and (ZIP, ZIPS, uncompressed) read by capture_pipeline.exchange.exr, in memory;
+# other EXR files through the OpenEXR python bindings (v3 API: ``OpenEXR.File``).
+# (OpenImageIO, used before, is a nanobind module that reports "nanobind: leaked N
+# instances" at interpreter exit.)
 
 _EXR_CHANNELS = {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
 
@@ -117,44 +120,28 @@ def encode_exr(arr: np.ndarray, pixel_type: str = "half") -> bytes:
     return encode_exr_planes(np.moveaxis(a, 2, 0), _EXR_CHANNELS[a.shape[2]], pixel_type)
 
 
-def _cpus() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
-
-
 def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half",
-                      threads: int | None = None) -> bytes:
-    """Channel planes ``(C, H, W)`` float named ``names`` -> bytes of a tiled (64x64, one
-    level) ZIP-compressed EXR (as :func:`encode_exr`; planes avoid an interleaved copy).
-    Tiles are compressed on ``threads`` threads (default: the CPUs this process may use);
-    the bytes do not depend on it."""
-    import OpenEXR
+                      threads: int | None = None, tile: int = 64) -> bytes:
+    """Channel planes ``(C, H, W)`` float named ``names`` -> bytes of a ZIP-compressed EXR,
+    tiled ``tile x tile`` (one level; ``tile=0``: scanline, 16 lines a chunk), as
+    :func:`encode_exr` (planes avoid an interleaved copy; float16 planes are written as
+    they are).  Chunks are deflated on ``threads`` threads (default: the CPUs this
+    process may use); the bytes do not depend on it."""
+    from capture_pipeline.exchange import exr
 
     if pixel_type not in ("half", "float"):
         raise ValueError(f"write_exr: pixel_type must be 'half' or 'float', got {pixel_type!r}")
     if planes.ndim != 3 or len(names) != planes.shape[0]:
         raise ValueError(f"write_exr: planes {planes.shape} must be (C, H, W) with C = "
                          f"{len(names)} names")
-    if pixel_type == "half" and planes.dtype == np.float16:
-        chans = {name: np.ascontiguousarray(planes[i]) for i, name in enumerate(names)}
-    elif pixel_type == "half":  # numpy's astype bits, compiled (capture_pipeline.imaging.half)
+    if pixel_type == "half" and planes.dtype != np.float16:
+        # numpy's astype bits, compiled (capture_pipeline.imaging.half)
         from capture_pipeline.imaging.half import to_half
 
-        chans = {name: to_half(planes[i]) for i, name in enumerate(names)}
-    else:
-        chans = {name: np.ascontiguousarray(planes[i], dtype=np.float32) for i, name in enumerate(names)}
-    # tiles are written in INCREASING_Y order whatever the thread count
-    OpenEXR.set_global_thread_count(_cpus() if threads is None else max(0, int(threads)))
-    tiles = OpenEXR.TileDescription()
-    tiles.xSize = tiles.ySize = 64
-    tiles.mode = OpenEXR.ONE_LEVEL
-    tiles.roundingMode = OpenEXR.ROUND_DOWN
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.tiledimage, "tiles": tiles}
-    buf = io.BytesIO()
-    OpenEXR.File(header, chans).write(buf)
-    return buf.getvalue()
+        planes = to_half(planes)
+    elif pixel_type == "float":
+        planes = np.asarray(planes, dtype=np.float32)
+    return exr.encode(planes, tuple(names), tile=tile, threads=threads)
 
 
 def write_exr(path: PathLike | None, arr: np.ndarray, pixel_type: str = "half") -> bytes:
@@ -166,9 +153,8 @@ def write_exr(path: PathLike | None, arr: np.ndarray, pixel_type: str = "half") 
     return data
 
 
-def decode_exr(data: bytes, name: str = "<bytes>") -> np.ndarray:
-    """EXR bytes -> ``(H, W, C)`` float32: ``R G B (A)`` in that order when present, a
-    single channel as is, else all channels in name order.  ``name`` is for errors."""
+def _exr_bindings(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
+    """Any EXR through the OpenEXR bindings -> ``(planes (C, H, W), names in name order)``."""
     import OpenEXR
 
     try:
@@ -180,12 +166,43 @@ def decode_exr(data: bytes, name: str = "<bytes>") -> np.ndarray:
     if not chans:
         raise InputError(f"{name}: EXR file has no channels")
     names = sorted(chans)
-    if {"R", "G", "B"} <= set(names):
-        names = ["R", "G", "B"] + (["A"] if "A" in chans else [])
     planes = [np.asarray(chans[n].pixels) for n in names]
     if any(p.shape != planes[0].shape or p.ndim != 2 for p in planes):
         raise InputError(f"{name}: EXR channels {names} are subsampled or of unequal size")
-    return np.stack(planes, axis=-1).astype(np.float32)
+    if len({p.dtype for p in planes}) > 1:
+        planes = [p.astype(np.float32) for p in planes]
+    return np.stack(planes), names
+
+
+def decode_exr_planes(data: bytes, name: str = "<bytes>", out: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, list[str]]:
+    """EXR bytes -> ``(planes (C, H, W), names)``, the channels in name order (``A B G R``)
+    in the file's pixel type (float16 for half), decoded into ``out`` when it is a
+    C-contiguous array of that shape and dtype (a stage reuses one buffer for every
+    frame), else into a new array.  ``name`` is for errors."""
+    from capture_pipeline.exchange import exr
+
+    got = exr.decode(data, name, out=out)
+    if got is not None:
+        return got
+    planes, names = _exr_bindings(data, name)
+    if out is not None and out.shape == planes.shape and out.dtype == planes.dtype and out.flags.c_contiguous:
+        out[...] = planes
+        planes = out
+    return planes, names
+
+
+def decode_exr(data: bytes, name: str = "<bytes>") -> np.ndarray:
+    """EXR bytes -> ``(H, W, C)`` float32: ``R G B (A)`` in that order when present, a
+    single channel as is, else all channels in name order.  ``name`` is for errors."""
+    planes, names = decode_exr_planes(data, name)
+    order = list(range(len(names)))
+    if {"R", "G", "B"} <= set(names):
+        order = [names.index(c) for c in ("R", "G", "B")] + ([names.index("A")] if "A" in names else [])
+    out = np.empty(planes.shape[1:] + (len(order),), np.float32)
+    for k, i in enumerate(order):
+        out[:, :, k] = planes[i]
+    return out
 
 
 def read_exr(path: PathLike) -> np.ndarray:

@@ -85,15 +85,13 @@ def test_exr_in_memory_deterministic_tiled_no_datetime(tmp_path):
 
 def test_exr_planes_equal_the_interleaved_writer():
     """encode_exr_planes((C, H, W)) writes the same bytes as encode_exr((H, W, C)) (the
-    texture stage writes planes), whatever OpenEXR's thread count; bad shapes refused."""
-    import OpenEXR
-
+    texture stage writes planes), whatever the deflate thread count; bad shapes refused."""
     a = np.random.default_rng(4).uniform(0, 2, size=(130, 200, 4)).astype(np.float32)
     planes = np.ascontiguousarray(np.moveaxis(a, 2, 0))
     ref = im.encode_exr(a)
     assert im.encode_exr_planes(planes, ("R", "G", "B", "A"), threads=0) == ref
     assert im.encode_exr_planes(planes, ("R", "G", "B", "A"), threads=2) == ref
-    assert OpenEXR.global_thread_count() == 2
+    assert im.encode_exr_planes(planes, ("R", "G", "B", "A"), threads=5) == ref
     with pytest.raises(ValueError, match=r"planes \(4, 130, 200\) must be \(C, H, W\) with C = 3"):
         im.encode_exr_planes(planes, ("R", "G", "B"))
 
