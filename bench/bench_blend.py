@@ -18,6 +18,7 @@ Writes bench/results/blend.json.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -65,11 +66,11 @@ def one_frame(path: str) -> dict:
     import numpy as np
 
     from bench.common import peak_rss_mib
-    from capture_pipeline.exchange.images import encode_exr_planes
+    from capture_pipeline.exchange.images import decode_exr_planes, encode_exr_planes
     from capture_pipeline.exchange.template import default_template
     from stages.blend import Config
-    from stages.blend.kernels import Blender, auto_levels, blend_frame, feathered_mask, log_template, reach
-    from stages.blend.run import _preview
+    from stages.blend.kernels import Blender, auto_levels, blend_frame, feathered_mask, log_template
+    from stages.blend.run import EXR_TILE, _preview
     from stages.blend.tone import to_grid
 
     cfg = Config()
@@ -78,27 +79,29 @@ def one_frame(path: str) -> dict:
     # warm the compiled kernels on a small frame (numba's cache loads once per process)
     small = np.zeros((64, 64, 4), np.float32)
     blend_frame(small, np.ones((64, 64), np.float32), np.zeros((64, 64, 3), np.float32), 1, cfg.feather)
+    decode_exr_planes(encode_exr_planes(np.zeros((4, 64, 64), np.float16), ("R", "G", "B", "A")))
     t0 = time.perf_counter()
     fm = feathered_mask(t.alpha_weight(), R, cfg.feather)
     logP = log_template(to_grid(t.albedo_linear(), R))  # the toned albedo costs the same
-    reach(fm, auto_levels(R))
-    blender = Blender(R, auto_levels(R), cfg.feather)
+    blender = Blender(R, auto_levels(R), cfg.feather, fm, logP)  # with the blend's reach
     setup = time.perf_counter() - t0
-    from capture_pipeline.exchange.images import decode_exr
-
     out = {"setup_s": round(setup, 3)}
+    buf = None
     for k in ("first", "second"):  # the chunk's first frame, and one after it (buffers reused)
-        t0 = time.perf_counter()
-        tex = decode_exr(data, path)
-        t1 = time.perf_counter()
-        planes, a = blender(tex, fm, logP)
-        t2 = time.perf_counter()
-        exr = encode_exr_planes(planes, ("R", "G", "B"), "half")
+        t0, c0 = time.perf_counter(), time.process_time()
+        buf, names = decode_exr_planes(data, path, out=buf)
+        t1, c1 = time.perf_counter(), time.process_time()
+        planes, a = blender(buf, names)
+        t2, c2 = time.perf_counter(), time.process_time()
+        exr = encode_exr_planes(planes, ("R", "G", "B"), "half", tile=EXR_TILE)
+        tx, cx = time.perf_counter(), time.process_time()
         png = _preview(planes, 1024)
-        t3 = time.perf_counter()
-        del tex
+        t3, c3 = time.perf_counter(), time.process_time()
         out[k] = {"decode_s": round(t1 - t0, 3), "blend_s": round(t2 - t1, 3), "encode_s": round(t3 - t2, 3),
-                  "frame_s": round(t3 - t0, 3)}
+                  "exr_encode_s": round(tx - t2, 3), "preview_s": round(t3 - tx, 3), "frame_s": round(t3 - t0, 3),
+                  "cpu_s": {"decode": round(c1 - c0, 2), "blend": round(c2 - c1, 2), "exr_encode": round(cx - c2, 2),
+                            "preview": round(c3 - cx, 2), "frame": round(c3 - c0, 2)},
+                  "load_avg_1min": round(os.getloadavg()[0], 2)}
     out.update(exr_mib=round(len(exr) / 2 ** 20, 1), preview_kib=round(len(png) / 1024, 1),
                peak_rss_mib=round(peak_rss_mib(), 1))
     return out

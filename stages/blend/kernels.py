@@ -2,7 +2,10 @@
 
 Arrays (``R`` the texture's resolution, row 0 at the top):
 
-- ``tex (R, R, 4) float32``: the texture stage's linear RGB and coverage ``A`` in [0, 1];
+- ``planes (C, R, R) float16`` with channel names: the texture stage's half floats, linear
+  ``R G B`` and coverage ``A`` in [0, 1] (in the EXR's name order as decoded; read through
+  a half -> float32 table, and copied as bits where the alpha is 1);
+  :func:`texture_planes` makes them from a float32 ``(R, R, 4)`` RGBA texture;
 - ``fm (R, R) float32``: the template's alpha mask, feathered (:func:`feathered_mask`);
 - ``P (R, R, 3) float32``: the toned template albedo (linear RGB);
 - result: planes ``(3, R, R) float16`` (the EXR's) and the alpha ``a (R, R) float32``.
@@ -32,7 +35,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from capture_pipeline.imaging.half import half_bits
+from capture_pipeline.imaging.half import float_table, half_bits
 from capture_pipeline.jit import njit, prange
 
 
@@ -65,8 +68,10 @@ def _snap(e: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, parallel=True)
-def _observed_blocks(cov, d, out):
-    """``out (R / d, R / d)``: the fraction of each ``d x d`` block's texels with coverage > 0."""
+def _observed_blocks(cov, bits, d, out):
+    """``out (R / d, R / d)``: the fraction of each ``d x d`` block's texels with coverage
+    > 0 (``cov`` float32, or with ``bits`` half-float bits ``uint16``: > 0 is 1..0x7C00,
+    +inf included)."""
     S = out.shape[0]
     inv = np.float32(1.0) / np.float32(d * d)
     for i in prange(S):
@@ -74,7 +79,8 @@ def _observed_blocks(cov, d, out):
             n = 0
             for y in range(i * d, i * d + d):
                 for x in range(j * d, j * d + d):
-                    if cov[y, x] > np.float32(0):
+                    v = cov[y, x]
+                    if (v >= 1 and v <= 0x7C00) if bits else v > 0:
                         n += 1
             out[i, j] = np.float32(n) * inv
 
@@ -82,14 +88,15 @@ def _observed_blocks(cov, d, out):
 def observed_blur(coverage: np.ndarray, feather: float, out: np.ndarray | None = None) -> np.ndarray:
     """``(R, R) float32``: the observed texels' indicator (coverage > 0) blurred by a Gaussian
     of sigma ``feather x R`` texels, on a grid of at most 1024 (block fractions down,
-    bilinear up, into ``out`` when given)."""
+    bilinear up, into ``out`` when given); ``coverage`` float32 or float16."""
     R = coverage.shape[0]
     d = max(1, R // 1024)
     if d == 1:
         small = (coverage > 0).astype(np.float32)
     else:
         small = np.empty((R // d, R // d), np.float32)
-        _observed_blocks(coverage, d, small)
+        half = coverage.dtype == np.float16
+        _observed_blocks(coverage.view(np.uint16) if half else np.asarray(coverage, np.float32), half, d, small)
     sigma = float(feather) * R / d
     b = cv2.GaussianBlur(small, (0, 0), sigma, borderType=cv2.BORDER_REFLECT) if sigma > 0 else small
     if d == 1:
@@ -150,15 +157,19 @@ def log_template(P: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, parallel=True)
-def _prepare(tex, fm, blur, logP, a, d):
-    R = tex.shape[0]
+def _prepare(tb, ch, ft, fm, blur, logP, a, d):
+    """``tb (C, R, R)`` the texture's half-float bits (channel ``ch[k]`` holds R, G, B, A
+    for ``k`` = 0..3; ``ft`` their float32 values): the alpha into ``a`` and ``D`` into ``d``."""
+    R = tb.shape[1]
     eps = np.float32(LOG_EPS)
+    cA = ch[3]
     for i in prange(R):
         for j in range(R):
-            c = min(max(tex[i, j, 3], np.float32(0)), np.float32(1))
+            cov = ft[tb[cA, i, j]]
+            c = min(max(cov, np.float32(0)), np.float32(1))
             # observed_feather's value, in place
             e = np.float32(0)
-            if tex[i, j, 3] > np.float32(0):
+            if cov > np.float32(0):
                 e = min(max(np.float32(2) * blur[i, j] - np.float32(1), np.float32(0)), np.float32(1))
                 if e > np.float32(1.0 - 1e-4):
                     e = np.float32(1)
@@ -170,36 +181,75 @@ def _prepare(tex, fm, blur, logP, a, d):
             a[i, j] = w
             for k in range(3):
                 if w > np.float32(0):
-                    d[i, j, k] = np.log(max(tex[i, j, k], np.float32(0)) + eps) - logP[i, j, k]
+                    d[i, j, k] = np.log(max(ft[tb[ch[k], i, j]], np.float32(0)) + eps) - logP[i, j, k]
                 else:
                     d[i, j, k] = np.float32(0)
 
 
 @njit(cache=True, parallel=True)
-def _compose(tex, logP, a, upacc, d0, upd1, out):
-    R = tex.shape[0]
+def _template_bits(logP, supp, out):
+    """``out (3, R, R)``: the half bits of the toned template, ``exp(logP) - eps`` clipped
+    at 0, outside the blend's reach ``supp`` (0 inside): what :func:`_compose`'s blend
+    gives there, where ``w = 0`` and every pyramid term is 0, computed once per chunk."""
+    R = logP.shape[0]
+    eps = np.float32(LOG_EPS)
+    for i in prange(R):
+        for j in range(R):
+            for k in range(3):
+                v = np.float32(0)
+                if not supp[i, j]:
+                    v = max(np.exp(logP[i, j, k]) - eps, np.float32(0))
+                out[k, i, j] = half_bits(v)
+
+
+@njit(cache=True, parallel=True)
+def _compose(tb, ch, ft, logP, a, upacc, d0, upd1, supp, tpl, out):
+    R = tb.shape[1]
     eps = np.float32(LOG_EPS)
     for i in prange(R):
         for j in range(R):
             w = a[i, j]
+            if not supp[i, j]:  # the toned template, the same bits every frame
+                for k in range(3):
+                    out[k, i, j] = tpl[k, i, j]
+                continue
             for k in range(3):
-                t = tex[i, j, k]
                 if w >= np.float32(1):
-                    v = t
+                    out[k, i, j] = tb[ch[k], i, j]  # the texture stage's half bits, as they are
                 else:
+                    t = ft[tb[ch[k], i, j]]
                     b = np.exp(logP[i, j, k] + upacc[i, j, k] + w * (d0[i, j, k] - upd1[i, j, k])) - eps
                     # w t + (1 - w) b: exactly b where w = 0 (0 t = 0), whatever t is
-                    v = max(w * t + (np.float32(1) - w) * b, np.float32(0))
-                out[k, i, j] = half_bits(v)
+                    out[k, i, j] = half_bits(max(w * t + (np.float32(1) - w) * b, np.float32(0)))
+
+
+def texture_planes(tex: np.ndarray) -> tuple[np.ndarray, tuple]:
+    """A float32 ``(R, R, 4)`` RGBA texture -> half planes ``(4, R, R)`` (R, G, B, A) and
+    their channel order, as :class:`Blender` takes them (the texture stage writes half
+    floats; the stage decodes them straight into planes)."""
+    from capture_pipeline.imaging.half import to_half
+
+    if tex.ndim != 3 or tex.shape[2] != 4:
+        raise ValueError(f"texture_planes: expected (R, R, 4), got {tex.shape}")
+    return to_half(np.moveaxis(tex, 2, 0)), ("R", "G", "B", "A")
 
 
 class Blender:
     """:func:`blend_frame` with its work arrays kept from frame to frame (a chunk's frames
     share one resolution): fresh gigabyte arrays per 8K frame cost more in page faults than
-    the arithmetic.  ``__call__`` returns planes that the next call overwrites."""
+    the arithmetic.  Made once per chunk with its template side (``fm``, ``logP``: the
+    blend's reach and the toned template's bits outside it are computed once);
+    ``__call__`` returns planes that the next call overwrites."""
 
-    def __init__(self, R: int, levels: int, feather: float):
+    def __init__(self, R: int, levels: int, feather: float, fm: np.ndarray, logP: np.ndarray):
         self.R, self.levels, self.feather = R, max(0, int(levels)), float(feather)
+        if fm.shape != (R, R) or logP.shape != (R, R, 3):
+            raise ValueError(f"Blender: fm {fm.shape} and logP {logP.shape}, expected ({R}, {R}) and ({R}, {R}, 3)")
+        self.fm = np.ascontiguousarray(fm, np.float32)
+        self.logP = np.ascontiguousarray(logP, np.float32)
+        self.supp = np.ascontiguousarray(reach(self.fm, self.levels))
+        self.tpl = np.empty((3, R, R), np.uint16)
+        _template_bits(self.logP, self.supp, self.tpl)
         f32 = np.float32
         self.a = np.empty((R, R), f32)
         self.blur = np.empty((R, R), f32)
@@ -217,13 +267,19 @@ class Blender:
         self.U = {lv: np.empty((sizes[lv], sizes[lv], 3), f32) for lv in range(1, self.levels)}
         self.ACC = {lv: np.empty((sizes[lv], sizes[lv], 3), f32) for lv in range(1, self.levels)}
 
-    def __call__(self, tex: np.ndarray, fm: np.ndarray, logP: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, planes: np.ndarray, names) -> tuple[np.ndarray, np.ndarray]:
+        """``planes (C, R, R) float16`` the texture's channels named ``names`` (R, G, B, A
+        among them, in any order: the EXR's name order A, B, G, R as decoded)."""
         R, L = self.R, self.levels
-        if tex.shape != (R, R, 4):
-            raise ValueError(f"Blender: texture {tex.shape}, expected ({R}, {R}, 4)")
-        tex = np.ascontiguousarray(tex, dtype=np.float32)
-        observed_blur(tex[:, :, 3], self.feather, out=self.blur)
-        _prepare(tex, fm, self.blur, logP, self.a, self.d0)
+        if planes.shape[1:] != (R, R) or planes.dtype != np.float16 or not {"R", "G", "B", "A"} <= set(names):
+            raise ValueError(f"Blender: texture planes {planes.shape} {planes.dtype} {list(names)}, expected "
+                             f"(C, {R}, {R}) float16 with R, G, B, A")
+        tb = np.ascontiguousarray(planes).view(np.uint16)
+        ch = np.array([list(names).index(c) for c in "RGBA"], np.int64)
+        ft = float_table()
+        observed_blur(planes[ch[3]], self.feather, out=self.blur)
+        fm, logP = self.fm, self.logP
+        _prepare(tb, ch, ft, fm, self.blur, logP, self.a, self.d0)
         if L > 0:
             D, A = self.D, self.A
             for lv in range(L):
@@ -241,14 +297,17 @@ class Blender:
                 acc = out
             cv2.pyrUp(acc, dst=self.upacc, dstsize=(R, R))
             cv2.pyrUp(D[1], dst=self.upd1, dstsize=(R, R))
-        _compose(tex, logP, self.a, self.upacc, self.d0, self.upd1, self.out.view(np.uint16))
+        _compose(tb, ch, ft, logP, self.a, self.upacc, self.d0, self.upd1, self.supp, self.tpl,
+                 self.out.view(np.uint16))
         return self.out, self.a
 
 
 def blend_frame(tex: np.ndarray, fm: np.ndarray, logP: np.ndarray, levels: int, feather: float
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """One frame (module doc; ``logP`` = :func:`log_template` of the toned template):
-    ``(planes (3, R, R) float16, a (R, R) float32)``, new arrays (:class:`Blender` keeps
-    them across frames)."""
-    planes, a = Blender(tex.shape[0], levels, feather)(tex, fm, logP)
-    return planes, a
+    """One frame of a float32 ``(R, R, 4)`` texture (rounded to half floats first, as the
+    texture stage stores it; module doc; ``logP`` = :func:`log_template` of the toned
+    template): ``(planes (3, R, R) float16, a (R, R) float32)``, new arrays
+    (:class:`Blender` keeps them across frames and takes the decoded planes)."""
+    planes, names = texture_planes(tex)
+    out, a = Blender(tex.shape[0], levels, feather, fm, logP)(planes, names)
+    return out, a

@@ -18,14 +18,23 @@ from capture_pipeline.errors import InputError
 from capture_pipeline.exchange.template import template_from_raw as load_template
 from capture_pipeline.schemas.mesh_sequence import MeshSequence
 from capture_pipeline.schemas.template import Template
-from capture_pipeline.schemas.texture import read_texture, texture_frames
-from stages.blend.kernels import Blender, auto_levels, feathered_mask, log_template, reach
+from capture_pipeline.schemas.texture import read_texture, read_texture_planes, texture_frames
+from stages.blend.kernels import Blender, auto_levels, feathered_mask, log_template
 from stages.blend.tone import skin_texels, subject_tone, to_grid, tone_albedo
 
 if TYPE_CHECKING:
     from stages.blend import Config
 
 SCHEMA = "blended_texture"
+#: The blended EXRs' layout: scanline (16 lines a chunk); tiles of 64 (the texture
+#: stage's) pack and unpack ~2x slower at 8K (exchange/exr.py) and nothing reads them by
+#: tile.
+EXR_TILE = 0
+
+
+def rgba_of(planes: np.ndarray, names) -> np.ndarray:
+    """Half planes named ``names`` -> ``(R, R, 4)`` float32 R, G, B, A (the QA frame's)."""
+    return np.stack([planes[list(names).index(c)] for c in "RGBA"], axis=-1).astype(np.float32)
 
 
 def check_layout(t: Template, ms: MeshSequence) -> None:
@@ -148,30 +157,31 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     qa = min(max(cfg.qa_frame, all_frames[0]), all_frames[-1])
     qa = min(all_frames, key=lambda f: abs(f - qa))
     R = None
-    fm = P = supp = blender = None
+    fm = P = supp = blender = buf = None
     alphas, digests = [], {}
     encoder = ThreadPoolExecutor(max_workers=1)
     try:
         for f in progress.track(frames, f"blend frames {frames[0]}-{frames[-1]}"):
             t0 = time.perf_counter()
-            tex = read_texture(view, f)
+            planes_in, names = read_texture_planes(view, f, out=buf)
+            buf = planes_in
             res.timing("read", time.perf_counter() - t0)
             if R is None:
-                R = tex.shape[0]
+                R = planes_in.shape[1]
                 t0 = time.perf_counter()
                 fm = feathered_mask(t.alpha_weight(), R, cfg.feather)
                 P = log_template(to_grid(tn.toned, R))
-                supp = reach(fm, levels_for(cfg, R))
-                blender = Blender(R, levels_for(cfg, R), cfg.feather)
+                blender = Blender(R, levels_for(cfg, R), cfg.feather, fm, P)
+                supp = blender.supp
                 res.timing("setup", time.perf_counter() - t0)
-            elif tex.shape[0] != R:
-                raise InputError(f"texture textures/{f:06d}.exr: {tex.shape[0]} texels square, frame "
+            elif planes_in.shape[1] != R:
+                raise InputError(f"texture textures/{f:06d}.exr: {planes_in.shape[1]} texels square, frame "
                                  f"{frames[0]} has {R}: one resolution per texture artifact")
             t0 = time.perf_counter()
-            planes, a = blender(tex, fm, P)
+            planes, a = blender(planes_in, names)
             res.timing("blend", time.perf_counter() - t0)
             t0 = time.perf_counter()
-            exr = encoder.submit(encode_exr_planes, planes, ("R", "G", "B"), "half")
+            exr = encoder.submit(encode_exr_planes, planes, ("R", "G", "B"), "half", tile=EXR_TILE)
             png = _preview(planes, min(cfg.preview_size, R))
             S = min(cfg.stats_size, R)
             alphas.append(to_grid(a, S).astype(np.float16))
@@ -181,11 +191,11 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             digests[str(f)] = blake3.blake3(np.ascontiguousarray(
                 planes[:, ::k, ::k][:, ~supp[::k, ::k]]).tobytes()).hexdigest()
             if f == qa:
-                qa_frame(res, tex, planes, a, supp, t, f, inputs.memo)
+                qa_frame(res, rgba_of(planes_in, names), planes, a, supp, t, f, inputs.memo)
             res.file(f"textures/{f:06d}.exr", exr.result(), media_type="image/x-exr")
             res.file(f"previews/{f:06d}.png", png, media_type="image/png")
             res.timing("encode", time.perf_counter() - t0)
-            del tex, planes, a, exr
+            del planes, a, exr
     finally:
         encoder.shutdown(wait=True)
     res.array(f"alpha/{frames[0]:06d}.npy", np.stack(alphas), units="blend alpha [0, 1]")
