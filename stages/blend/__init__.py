@@ -69,9 +69,15 @@ class Config:
                                                  "neutral) of the brow, nose-tip, eye and lip "
                                                  "landmarks does not count for the tone "
                                                  "(brows are painted on the face region)")
-    match_contrast: bool = field_doc(True, "scale the template's CIELAB deviations by the "
-                                           "ratio of the subject's to the template's spread "
-                                           "(Reinhard et al. 2001), not only shift the median")
+    match_contrast: bool = field_doc(False, "scale the template's CIELAB deviations by the "
+                                            "ratio of the subject's to the template's spread "
+                                            "(Reinhard et al. 2001), not only shift the median; "
+                                            "off: the ratio (1.2-2 on the simulated skins) also "
+                                            "amplifies the template's own large-scale shading, "
+                                            "and beside the boundary the toned template was "
+                                            "further from the subject's skin with it (band "
+                                            "means 1.16/1.00/0.85 CIEDE2000 light to dark, "
+                                            "against 0.87/0.80/0.74 without)")
     contrast_range: tuple = field_doc((0.5, 2.0), "bounds of that ratio per channel (a "
                                                   "spread measured on few texels must not "
                                                   "flatten or blow up the template's detail)")

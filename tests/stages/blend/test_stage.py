@@ -42,12 +42,12 @@ SYNTH = dict(frames=3, scale=0.125, cameras=12, seed=0, texture_size=RES)
 #: Band beside the boundary (mm on the template neutral) and the low-pass (texels).
 BAND_MM = 10.0
 LOWPASS_TEXELS = 2.0
-#: Per-texel mean CIEDE2000 in the band, on the three simulated skins: not the issue's 2.5
-#: (measured 2.74, 2.53, 2.17 light to dark): two independent skins of one tone differ
-#: texel by texel by their own low-frequency mottling (L* spread ~2.7 each, so ~2.3 units
-#: per texel even for equal medians), which a 2-texel low-pass does not remove; the
-#: issue's bound is held by the band's mean colours (the tone), 0.85-1.16.
-PER_TEXEL_DE_MAX = 3.0
+#: The per-texel measure's floor is measured, not assumed: two independent skins of the
+#: same simulated tone (seeds 11 and 12) differ texel by texel in the band by 3.1-3.9
+#: CIEDE2000 at this low-pass (their own mottling), so the per-texel mean is a texture
+#: measure as much as a tone measure; the toned template must be no further from the
+#: subject than such a twin, as well as within the issue's 2.5.
+TWIN_SEED = 12
 
 
 def _synth():
@@ -201,8 +201,8 @@ def _band_de(tpl, out: np.ndarray, gt: np.ndarray, alpha: np.ndarray, fm: np.nda
 def test_toned_template_matches_the_subject_beside_the_boundary(run, template):
     """CIEDE2000 between the blended texture's template side and the subject's
     ground-truth skin in the band beside the boundary <= 2.5 (issue 13), every frame, both
-    between the band's mean colours (measured 0.63) and as the mean over its texels
-    (2.34; 2.28-2.39 over bands of 5-20 mm); the template's skin started 37 units away."""
+    between the band's mean colours and as the mean over its texels (printed); the
+    template's skin started 37 units away."""
     from stages.blend import Config
     from stages.blend.kernels import feathered_mask
 
@@ -223,8 +223,10 @@ def test_tone_transfer_three_subjects_light_to_dark(run, template):
     light end, middle and dark end of the simulator's line (tones 0, 0.4, 0.75; the
     template is 1.5), each >= 15 CIEDE2000 from the template: the capture is the subject's
     ground-truth albedo with frame 0's real coverage, so only the tone is under test.
-    CIEDE2000 between the band's mean colours <= 2.5 for each (measured 1.16, 1.00, 0.85),
-    the per-texel mean <= PER_TEXEL_DE_MAX (measured 2.74, 2.53, 2.17: see there)."""
+    In the band beside the boundary, CIEDE2000 <= 2.5 between the band's mean colours
+    (measured 0.87, 0.80, 0.74) and as the per-texel mean (2.21, 2.13, 1.93), and the
+    per-texel mean below that of a second skin of the subject's own tone (TWIN_SEED:
+    3.94, 3.57, 3.08): the template is toned as close as a twin could be."""
     from fixtures.skin import make_skin
     from fixtures.template_albedo import _ToneOverride, generic_head
     from stages.blend import Config
@@ -247,11 +249,16 @@ def test_tone_transfer_three_subjects_light_to_dark(run, template):
         tex = np.concatenate([skin, cov[:, :, None]], axis=2)
         planes, a = blend_frame(tex, fm, log_template(to_grid(toned, R)), auto_levels(R), cfg.feather)
         out = np.moveaxis(planes, 0, 2).astype(np.float32)
-        r = _band_de(template, out, skin, a, fm, {"template_before": tpl, "subject": subj})
+        stats = {"template_before": tpl, "subject": subj}
+        r = _band_de(template, out, skin, a, fm, stats)
+        twin = make_skin(head, R, _ToneOverride(np.random.default_rng(TWIN_SEED), tone_value)).albedo
+        floor = _band_de(template, twin, skin, a, fm, stats)
         print(f"tone {tone_value}: subject L*a*b* {np.round(subj['median'], 1)}, {before:.1f} CIEDE2000 from "
-              f"the template; band of {r['n']}: mean {r['mean']:.2f}, of the means {r['of_means']:.2f}")
+              f"the template; band of {r['n']}: mean {r['mean']:.2f}, of the means {r['of_means']:.2f}; "
+              f"a twin of the same tone: mean {floor['mean']:.2f}")
         assert before >= 15
-        assert r["n"] > 200 and r["of_means"] <= BLEND_TONE_DE_MAX and r["mean"] <= PER_TEXEL_DE_MAX
+        assert r["n"] > 200 and r["of_means"] <= BLEND_TONE_DE_MAX and r["mean"] <= BLEND_TONE_DE_MAX
+        assert r["mean"] < floor["mean"]
 
 
 def test_rerun_is_a_cache_hit(run):
