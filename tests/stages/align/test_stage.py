@@ -146,11 +146,13 @@ def _signed_errors(perf, out) -> tuple[np.ndarray, np.ndarray]:
     return np.degrees((C.inv() * RE).as_rotvec()), C.inv().apply(tE - tE.mean(axis=0))
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13's |corr(pose error, jawOpen)| < 0.2 is not met literally: "
-                   "measured r = 0.23 (angle) and -0.09 (translation) with the default stable sigma (0.3 mm), "
-                   "0.18-0.30 over sigma 0.2-0.4 mm, on errors of 0.0003 deg / 0.0007 mm, 150x below the pose "
-                   "bounds (soft tissue of fixtures.deform leaks onto the stable region); the jaw-explained "
-                   "error is bounded in test_pose_from_ground_truth_meshes instead")
+@pytest.mark.xfail(strict=True, reason="issue 13's |corr(pose error, jawOpen)| < 0.2 is not met literally on this "
+                   "take: r = 0.23 (angle), -0.09 (translation) on errors of 0.0003 deg / 0.0007 mm. Cause "
+                   "(docs/align.md): the error is the soft tissue of fixtures.deform on the stable region, 10x "
+                   "of it driven by the head's accelerations, not by the jaw (speech-driven soft tissue alone: "
+                   "0.00006 deg); those drive signals correlate with this take's jaw track by chance (|r| up to "
+                   "0.42 over 3 s of smooth sway), and the sign and size of r follow the take, not the estimator "
+                   "(15 s takes: -0.12 seed 3, 0.33 seed 4; a 30 mm dilated stable region: -0.22 seed 4)")
 def test_pose_error_magnitude_uncorrelated_with_jaw(gt):
     """The issue's literal bound: |r| < 0.2 between the per-frame pose error (angle,
     translation length) and the jaw-open weight."""
