@@ -70,7 +70,7 @@ def one_frame(path: str) -> dict:
     from capture_pipeline.exchange.template import default_template
     from stages.blend import Config
     from stages.blend.kernels import Blender, auto_levels, blend_frame, feathered_mask, log_template
-    from stages.blend.run import EXR_TILE, _preview
+    from stages.blend.run import EXR_LEVEL, EXR_TILE, _preview
     from stages.blend.tone import to_grid
 
     cfg = Config()
@@ -93,7 +93,7 @@ def one_frame(path: str) -> dict:
         t1, c1 = time.perf_counter(), time.process_time()
         planes, a = blender(buf, names)
         t2, c2 = time.perf_counter(), time.process_time()
-        exr = encode_exr_planes(planes, ("R", "G", "B"), "half", tile=EXR_TILE)
+        exr = encode_exr_planes(planes, ("R", "G", "B"), "half", tile=EXR_TILE, level=EXR_LEVEL)
         tx, cx = time.perf_counter(), time.process_time()
         png = _preview(planes, 1024)
         t3, c3 = time.perf_counter(), time.process_time()

@@ -42,7 +42,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from capture_pipeline.errors import InputError
-from capture_pipeline.jit import njit, prange
+from capture_pipeline.jit import njit
 
 MAGIC = b"\x76\x2f\x31\x01"
 #: compression id -> scanlines per chunk (NO_COMPRESSION, ZIPS, ZIP)
@@ -50,75 +50,69 @@ _LINES = {0: 1, 2: 1, 3: 16}
 ZIP = 3
 #: pixel type id (HALF, FLOAT) <-> numpy dtype
 _TYPES = {1: np.dtype(np.float16), 2: np.dtype(np.float32)}
-#: libdeflate level for the chunks: on the 8K blend bench level 1 writes 2.3x faster than
-#: 6 for a file 1.2x larger; 4 is between
+#: libdeflate level for the chunks (1..12): on the 8K blend bench's half RGB frame level 4
+#: costs 2.4-2.5 CPU-s for 42.6 MiB, level 1 1.8-1.9 CPU-s for 44.9 MiB
 LEVEL = 4
 
 
 # ---------------------------------------------------------------- compiled byte passes
 
-@njit(cache=True, parallel=True)
-def _pack(src, rects, offs, out):
-    """``src (C, H, W')`` byte pairs (``uint16``, low byte first; ``W'`` pairs a line) ->
-    ``out``: chunk ``k``'s bytes (its lines x channels x the pairs of columns
-    ``rects[k, 2]..rects[k, 3]`` of rows ``rects[k, 0]..rects[k, 1]``) reordered and
-    predicted (module doc) at ``offs[k]``: the low bytes (each minus the previous low
-    byte + 128), then the high bytes (the first minus the last low byte), one pass."""
-    C = src.shape[0]
-    for k in prange(rects.shape[0]):
-        r0, r1, q0, q1 = rects[k, 0], rects[k, 1], rects[k, 2], rects[k, 3]
-        base = offs[k]
-        half = (r1 - r0) * C * (q1 - q0)  # low bytes first, then as many high bytes
-        j = base
-        pl = np.int32(128)  # the first byte is kept: b - 128 + 128
-        ph = np.int32(128)
-        for y in range(r0, r1):
-            for c in range(C):
-                for q in range(q0, q1):
-                    v = np.int32(src[c, y, q])
-                    lo = v & 255
-                    hi = v >> 8
-                    out[j] = np.uint8((lo - pl + 128) & 255)
-                    out[j + half] = np.uint8((hi - ph + 128) & 255)
-                    pl = lo
-                    ph = hi
-                    j += 1
-        # the first high byte follows the last low byte
-        out[base + half] = np.uint8((np.int32(src[0, r0, q0] >> 8) - pl + 128) & 255)
+@njit(cache=True)
+def _pack(src, order, r0, r1, q0, q1, out):
+    """One chunk: rows ``r0..r1``, byte pairs ``q0..q1`` of every channel ``order[c]`` of
+    ``src (C, H, W')`` (``uint16`` pairs, low byte first) -> ``out`` (its lines x channels
+    x pairs, reordered and predicted, module doc): the low bytes (each minus the previous
+    low byte + 128), then the high bytes (the first minus the last low byte), one pass.
+    Serial: the writer's threads each run it on their own chunks."""
+    C = order.shape[0]
+    half = (r1 - r0) * C * (q1 - q0)  # low bytes first, then as many high bytes
+    j = 0
+    pl = np.int32(128)  # the first byte is kept: b - 128 + 128
+    ph = np.int32(128)
+    for y in range(r0, r1):
+        for c in range(C):
+            ch = order[c]
+            for q in range(q0, q1):
+                v = np.int32(src[ch, y, q])
+                lo = v & 255
+                hi = v >> 8
+                out[j] = np.uint8((lo - pl + 128) & 255)
+                out[j + half] = np.uint8((hi - ph + 128) & 255)
+                pl = lo
+                ph = hi
+                j += 1
+    # the first high byte follows the last low byte
+    out[half] = np.uint8((np.int32(src[order[0], r0, q0] >> 8) - pl + 128) & 255)
 
 
 @njit(cache=True)
-def _unpack(raw, rects, offs, predicted, dst):
-    """The inverse of :func:`_pack` for the chunks ``k`` whose bytes lie in ``raw`` at
-    ``offs[k]``, into ``dst (C, H, W' * 2)`` (bytes; the pairs' low byte first); chunks
-    with ``predicted[k]`` False are raw scanline bytes (stored, not compressed) and are
-    copied.  Serial: the reader's threads each run it on their own chunks."""
+def _unpack(raw, predicted, r0, r1, q0, q1, dst):
+    """The inverse of :func:`_pack` for one chunk's bytes ``raw`` into ``dst (C, H, W' * 2)``
+    (bytes; each pair's low byte first); with ``predicted`` False the chunk holds raw
+    scanline bytes (stored, not compressed) and is copied.  Serial (the reader's
+    threads)."""
     C = dst.shape[0]
-    for k in range(rects.shape[0]):
-        r0, r1, q0, q1 = rects[k, 0], rects[k, 1], rects[k, 2], rects[k, 3]
-        base = offs[k]
-        if not predicted[k]:
-            j = base
-            for y in range(r0, r1):
-                for c in range(C):
-                    for q in range(2 * q0, 2 * q1):
-                        dst[c, y, q] = raw[j]
-                        j += 1
-            continue
-        acc = np.int32(128)  # the first byte is kept as it is
-        j = base
+    j = 0
+    if not predicted:
         for y in range(r0, r1):
             for c in range(C):
-                for q in range(q0, q1):
-                    acc = (acc + np.int32(raw[j]) - 128) & 255
-                    dst[c, y, 2 * q] = np.uint8(acc)
+                for q in range(2 * q0, 2 * q1):
+                    dst[c, y, q] = raw[j]
                     j += 1
-        for y in range(r0, r1):
-            for c in range(C):
-                for q in range(q0, q1):
-                    acc = (acc + np.int32(raw[j]) - 128) & 255
-                    dst[c, y, 2 * q + 1] = np.uint8(acc)
-                    j += 1
+        return
+    acc = np.int32(128)  # the first byte is kept as it is
+    for y in range(r0, r1):
+        for c in range(C):
+            for q in range(q0, q1):
+                acc = (acc + np.int32(raw[j]) - 128) & 255
+                dst[c, y, 2 * q] = np.uint8(acc)
+                j += 1
+    for y in range(r0, r1):
+        for c in range(C):
+            for q in range(q0, q1):
+                acc = (acc + np.int32(raw[j]) - 128) & 255
+                dst[c, y, 2 * q + 1] = np.uint8(acc)
+                j += 1
 
 
 # ---------------------------------------------------------------- header
@@ -184,29 +178,29 @@ def encode(planes: np.ndarray, names: tuple | list, tile: int = 64, level: int =
         raise ValueError(f"exr.encode: planes must be float16 or float32, got {planes.dtype}")
     if not all(isinstance(n, str) and n and "\0" not in n and len(n) < 32 for n in names):
         raise ValueError(f"exr.encode: channel names must be 1-31 characters, got {list(names)}")
+    if not 1 <= int(level) <= 12:
+        raise ValueError(f"exr.encode: level must be in 1..12, got {level}")
     if tile < 0 or planes.shape[1] == 0 or planes.shape[2] == 0:
         raise ValueError(f"exr.encode: tile must be >= 0 and the planes non-empty, got {tile}, {planes.shape}")
     C, H, W = planes.shape
-    order = sorted(range(C), key=lambda i: names[i])
-    src = np.ascontiguousarray(planes if order == list(range(C)) else planes[order])
+    order = np.array(sorted(range(C), key=lambda i: names[i]), np.int64)
+    src = np.ascontiguousarray(planes)
     pp = src.dtype.itemsize // 2  # byte pairs per sample
-    rects = _rects(H, W, _LINES[ZIP], tile)
-    sizes = (rects[:, 1] - rects[:, 0]) * (rects[:, 3] - rects[:, 2]) * C * pp * 2
-    offs = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    packed = np.empty(int(sizes.sum()), np.uint8)
     pairs = src.view(np.uint16).reshape(C, H, W * pp)
-    _pack(pairs, rects * np.array([1, 1, pp, pp]), offs, packed)
-    mv = memoryview(packed)
+    rects = _rects(H, W, _LINES[ZIP], tile)
     per = max(1, len(rects) // (16 * _workers(threads)))  # chunks per task
+    largest = int(((rects[:, 1] - rects[:, 0]) * (rects[:, 3] - rects[:, 2])).max()) * C * pp * 2
 
     def one(k0: int) -> list[bytes]:
         outs = []
+        scratch = np.empty(largest, np.uint8)
         for k in range(k0, min(len(rects), k0 + per)):
             r0, r1, x0, x1 = (int(v) for v in rects[k])
-            body = mv[offs[k]:offs[k] + sizes[k]]
+            body = scratch[:(r1 - r0) * (x1 - x0) * C * pp * 2]
+            _pack(pairs, order, r0, r1, x0 * pp, x1 * pp, body)
             z = deflate.zlib_compress(body, int(level))
             if len(z) >= len(body):  # stored raw: the chunk's scanline bytes as they are
-                z = np.ascontiguousarray(np.moveaxis(src[:, r0:r1, x0:x1], 1, 0)).tobytes()
+                z = np.ascontiguousarray(np.moveaxis(src[order, r0:r1, x0:x1], 1, 0)).tobytes()
             head = struct.pack("<iiii", x0 // tile, r0 // tile, 0, 0) if tile else struct.pack("<i", r0)
             outs.append(head + struct.pack("<i", len(z)) + z)
         return outs
@@ -297,9 +291,8 @@ def decode(data: bytes, name: str = "<bytes>", out: np.ndarray | None = None,
     per = max(1, n // (16 * _workers(threads)))
 
     def one(k0: int) -> list[int]:
-        ks = range(k0, min(n, k0 + per))
-        bodies, idx, pred = [], [], []
-        for k in ks:
+        idx = []
+        for k in range(k0, min(n, k0 + per)):
             o = int(offsets[k])
             hl = 20 if tile else 8
             if o < 0 or o + hl > len(data):
@@ -315,8 +308,8 @@ def decode(data: bytes, name: str = "<bytes>", out: np.ndarray | None = None,
                 ok = 0 <= r < H and r % lines == 0
             if not ok or size < 0 or o + hl + size > len(data):
                 raise InputError(f"{name}: EXR chunk {k} is damaged (its header or size)")
-            r0, r1, x0, x1 = rects[j]
-            raw_n = int((r1 - r0) * (x1 - x0)) * C * dt.itemsize
+            r0, r1, x0, x1 = (int(v) for v in rects[j])
+            raw_n = (r1 - r0) * (x1 - x0) * C * dt.itemsize
             body = mv[o + hl:o + hl + size]
             if zipped and size < raw_n:
                 try:
@@ -325,17 +318,12 @@ def decode(data: bytes, name: str = "<bytes>", out: np.ndarray | None = None,
                     raise InputError(f"{name}: EXR chunk {k} does not inflate ({e})") from None
                 if len(body) != raw_n:
                     raise InputError(f"{name}: EXR chunk {k} inflates to {len(body)} bytes, expected {raw_n}")
-                pred.append(True)
+                _unpack(np.frombuffer(body, np.uint8), True, r0, r1, x0 * pp, x1 * pp, dst)
             elif size == raw_n:
-                pred.append(False)
+                _unpack(np.frombuffer(body, np.uint8), False, r0, r1, x0 * pp, x1 * pp, dst)
             else:
                 raise InputError(f"{name}: EXR chunk {k} holds {size} bytes, expected {raw_n}")
-            bodies.append(body)
             idx.append(j)
-        buf = np.frombuffer(b"".join(bodies), np.uint8)
-        sz = [len(b) for b in bodies]
-        offs = np.concatenate([[0], np.cumsum(sz)[:-1]]).astype(np.int64)
-        _unpack(buf, rects[idx] * np.array([1, 1, pp, pp]), offs, np.array(pred), dst)
         return idx
 
     with ThreadPoolExecutor(max_workers=_workers(threads)) as ex:

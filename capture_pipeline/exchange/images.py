@@ -121,12 +121,13 @@ def encode_exr(arr: np.ndarray, pixel_type: str = "half") -> bytes:
 
 
 def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half",
-                      threads: int | None = None, tile: int = 64) -> bytes:
+                      threads: int | None = None, tile: int = 64, level: int | None = None) -> bytes:
     """Channel planes ``(C, H, W)`` float named ``names`` -> bytes of a ZIP-compressed EXR,
     tiled ``tile x tile`` (one level; ``tile=0``: scanline, 16 lines a chunk), as
     :func:`encode_exr` (planes avoid an interleaved copy; float16 planes are written as
-    they are).  Chunks are deflated on ``threads`` threads (default: the CPUs this
-    process may use); the bytes do not depend on it."""
+    they are).  Chunks are deflated at libdeflate ``level`` (default
+    ``exchange.exr.LEVEL``) on ``threads`` threads (default: the CPUs this process may
+    use); the bytes do not depend on the threads."""
     from capture_pipeline.exchange import exr
 
     if pixel_type not in ("half", "float"):
@@ -141,7 +142,8 @@ def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half"
         planes = to_half(planes)
     elif pixel_type == "float":
         planes = np.asarray(planes, dtype=np.float32)
-    return exr.encode(planes, tuple(names), tile=tile, threads=threads)
+    return exr.encode(planes, tuple(names), tile=tile, level=exr.LEVEL if level is None else int(level),
+                      threads=threads)
 
 
 def write_exr(path: PathLike | None, arr: np.ndarray, pixel_type: str = "half") -> bytes:

@@ -30,6 +30,9 @@ SCHEMA = "blended_texture"
 #: stage's) pack and unpack ~2x slower at 8K (exchange/exr.py) and nothing reads them by
 #: tile.
 EXR_TILE = 0
+#: Their libdeflate level: 1 costs 0.55 CPU-s less than the default 4 on the 8K bench frame
+#: (1.85 against 2.45 CPU-s) for a file 5% larger (44.9 against 42.6 MiB).
+EXR_LEVEL = 1
 
 
 def rgba_of(planes: np.ndarray, names) -> np.ndarray:
@@ -181,7 +184,8 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             planes, a = blender(planes_in, names)
             res.timing("blend", time.perf_counter() - t0)
             t0 = time.perf_counter()
-            exr = encoder.submit(encode_exr_planes, planes, ("R", "G", "B"), "half", tile=EXR_TILE)
+            exr = encoder.submit(encode_exr_planes, planes, ("R", "G", "B"), "half", tile=EXR_TILE,
+                                 level=EXR_LEVEL)
             png = _preview(planes, min(cfg.preview_size, R))
             S = min(cfg.stats_size, R)
             alphas.append(to_grid(a, S).astype(np.float16))

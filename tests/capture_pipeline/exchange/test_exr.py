@@ -57,7 +57,7 @@ CASES = [((3, 70, 131), np.float16, ("R", "G", "B")), ((4, 130, 64), np.float16,
 def test_written_files_read_by_the_bindings_and_back(shape, dtype, names, tile):
     """Our bytes, read by the OpenEXR bindings: the header's type, tiles and ZIP, every
     channel bit for bit; read by exr.decode: the same planes, channels in name order; the
-    bytes are the same on 1 and 3 threads."""
+    bytes are the same on 1 and 3 threads; deflate levels 1 and 12 read back the same."""
     import OpenEXR
 
     a = _planes(shape, dtype)
@@ -74,6 +74,9 @@ def test_written_files_read_by_the_bindings_and_back(shape, dtype, names, tile):
     assert got == sorted(names)
     for i, n in enumerate(names):
         assert np.array_equal(planes[got.index(n)].view(np.uint8), a[i].view(np.uint8)), n
+    for level in (1, 12):
+        p2, _ = exr.decode(exr.encode(a, names, tile=tile, level=level))
+        assert np.array_equal(p2.view(np.uint8), planes.view(np.uint8))
 
 
 def test_raw_chunks_occur_and_smooth_data_compresses():
@@ -131,8 +134,10 @@ def test_damaged_files_raise_input_errors():
 
 
 def test_encode_refuses_bad_planes():
-    """Wrong dimensions, dtype or names: ValueError naming what was expected."""
+    """Wrong dimensions, dtype, names or deflate level: ValueError naming what was expected."""
     with pytest.raises(ValueError, match=r"must be \(C, H, W\) with C = 2 distinct names"):
         exr.encode(np.zeros((3, 4, 4), np.float16), ("R", "G"))
     with pytest.raises(ValueError, match="float16 or float32, got float64"):
         exr.encode(np.zeros((1, 4, 4)), ("Y",))
+    with pytest.raises(ValueError, match=r"level must be in 1..12, got 0"):
+        exr.encode(np.zeros((1, 4, 4), np.float16), ("Y",), level=0)
