@@ -99,6 +99,18 @@ TEXTURE_FLICKER_RATIO_MAX = 1.2
 #: QA warning: a LightStage head should leave fewer than 40% of the template's island
 #: texels unseen (back of the head under hair, mouth interior, eyeball leftovers).
 TEXTURE_MIN_OBSERVED = 0.6
+#: Placement check before texturing (issue 15, stages/texture/placement.py): the share of
+#: a frame's mesh vertices that must project into two or more views (in front of the
+#: cameras, inside the images, no occlusion test).  A mesh where the rig looks has nearly
+#: all (1.0 on the synthetic heads); the unit slip of issue 15 (mesh in mm, rig in scene
+#: units) left 0.18% of the texels observed.  0.25 leaves room for meshes reaching beyond
+#: the views (a ground plane, a whole body under a face rig).
+TEXTURE_MIN_PROJECTED = 0.25
+#: ... and the mesh must span at least this fraction of an image diagonal in its best
+#: view: a mesh in metres read as mm shrinks about the world origin, which a rig often
+#: centres on the subject, so it still "projects", into a few pixels (the synthetic head
+#: spans 0.44 of the diagonal of its nearest camera; 0.02 is 70 px of a 2832 x 2128 photo).
+TEXTURE_MIN_FOOTPRINT = 0.02
 
 # ---------------------------------------------------------------- track: blink closure
 # (stages/track/blink.py; tests/stages/track/test_blink.py, issue 12)

@@ -25,7 +25,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 
 StoreOpt = typer.Option(None, "--store", help="store folder or s3:// URL (default: workspace's, or "
                         "$CAPTURE_PIPELINE_STORE, or ~/.cache/capture-pipeline/store)")
-SetOpt = typer.Option(None, "--set", help="config KEY=VALUE")
+SetOpt = typer.Option(None, "--set", help="config KEY=VALUE (the command's stage, or the one stage it runs "
+                                           "that has KEY) or STAGE.KEY=VALUE for any stage the command runs")
 
 
 def _echo(msg: str) -> None:
@@ -289,10 +290,15 @@ def list_stages():
 
 # ------------------------------------------------------------------ stages on their own
 def _parse_set(items: Optional[List[str]], stage: str) -> dict:
+    """``--set KEY=VALUE`` / ``--set STAGE.KEY=VALUE`` items (TOML values, else strings),
+    kept as given for :func:`capture_pipeline.engine.standalone.resolve_settings`, which
+    places each in the stage it configures once the command's stages are known."""
+    from capture_pipeline.engine.standalone import COMMAND_LINE
+
     out: dict = {}
     for it in items or []:
         if "=" not in it:
-            raise ConfigError(f"--set {it}: expected KEY=VALUE")
+            raise ConfigError(f"--set {it}: expected KEY=VALUE or STAGE.KEY=VALUE")
         k, v = it.split("=", 1)
         try:
             import tomllib
@@ -301,7 +307,7 @@ def _parse_set(items: Optional[List[str]], stage: str) -> dict:
         except Exception:
             val = v
         out[k.strip()] = val
-    return {stage: out} if out else {}
+    return {COMMAND_LINE: out} if out else {}
 
 
 def _standalone(stage: str, raws: dict, out: Optional[Path], store: Optional[str],

@@ -39,11 +39,11 @@ from dataclasses import dataclass
 
 from capture_pipeline.engine.registry import register
 from capture_pipeline.engine.stage import Chunked, Input, Raw, Stage, field_doc
-from capture_pipeline.thresholds import CHUNK_FRAMES
+from capture_pipeline.thresholds import CHUNK_FRAMES, TEXTURE_MIN_PROJECTED
 from stages.texture.run import finalize, n_frames, run_chunk
 
 #: Part of every action key; what each value changed: docs/texture.md, "Versions".
-VERSION = "14"
+VERSION = "15"
 
 
 @dataclass(frozen=True)
@@ -92,6 +92,11 @@ class Config:
                                  "(clamped into the textured frame range)")
     frames: tuple = field_doc((), "frame range [A, B) to texture (B exclusive, 0-based "
                                   "capture frames); empty: every frame of the mesh sequence")
+    min_projected: float = field_doc(
+        TEXTURE_MIN_PROJECTED, "before texturing, at least this share of the first frame's mesh "
+                               "vertices must project into two or more views, else the stage "
+                               "fails naming the likely unit or frame slip (0 disables; "
+                               "capture_pipeline/thresholds.py gives the reason)")
 
     def __post_init__(self) -> None:
         if not 512 <= self.resolution <= 8192 or not (
@@ -106,6 +111,8 @@ class Config:
                             or not 0 <= self.frames[0] < self.frames[1]):
             raise ValueError(f"frames must be empty or [A, B] with integers 0 <= A < B, "
                              f"got {list(self.frames)}")
+        if not 0 <= self.min_projected <= 1:
+            raise ValueError(f"min_projected must be in [0, 1], got {self.min_projected}")
 
 
 register(Stage(

@@ -51,9 +51,18 @@ def above(alpha: np.ndarray, x: float) -> np.ndarray:
     return alpha.view(np.uint16) >= thr.view(np.uint16)
 
 
-def _defined(v):
-    """``v``, or None where it is a NaN float (JSON has no NaN)."""
-    return None if isinstance(v, (float, np.floating)) and np.isnan(v) else v
+def finite_json(v):
+    """``v`` with every float that is not finite (NaN, +-inf) replaced by None, through
+    dicts, lists and tuples (JSON has no NaN or infinity; numpy scalars become Python's)."""
+    if isinstance(v, dict):
+        return {k: finite_json(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [finite_json(x) for x in v]
+    if isinstance(v, (float, np.floating)):
+        return float(v) if np.isfinite(v) else None
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
 
 
 def qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
@@ -72,9 +81,8 @@ def qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
     full = inside & above(planes[3], 0.999)
     step = interior_step(planes[:3], full, channels_first=True, row_stride=stride)
     # a tiny texture or capture can leave no seam sample or no fully covered texel: the
-    # measure is then not defined (NaN), stored as null and shown as not measured
-    res.json("qa/frame.json", {"frame": f, "seam": {k: _defined(v) for k, v in sr.items()},
-                               "interior_step": _defined(step)})
+    # measure is then not defined (NaN; inf from overflowing texels), stored as null and shown as not measured
+    res.json("qa/frame.json", finite_json({"frame": f, "seam": sr, "interior_step": step}))
     for name, (u, v) in CROPS.items():
         res.array(f"qa/crops/{name}.npy", crop(planes, u, v, 256).astype(np.float16),
                   units="linear RGB")

@@ -70,7 +70,18 @@ def frame_range(inputs, cfg: Config) -> tuple[int, int]:
 
 
 def n_frames(inputs, cfg: Config) -> int:
+    """The frame count, once the first frame's mesh is found where the cameras look
+    (:func:`stages.texture.placement.check_placement`; the runner calls this once, before
+    any chunk runs)."""
+    from capture_pipeline.schemas.capture import FrameReader
+    from capture_pipeline.thresholds import TEXTURE_MIN_FOOTPRINT
+    from stages.texture.placement import check_placement
+
     a, b = frame_range(inputs, cfg)
+    if cfg.min_projected > 0:
+        check_placement(MeshSequence(inputs["meshes"]).vertices_at(a),
+                        cameras(inputs, cfg, FrameReader(inputs["ingest"])), cfg.min_projected, a,
+                        TEXTURE_MIN_FOOTPRINT)
     return b - a
 
 
