@@ -72,6 +72,10 @@ def plans(inputs, cfg: Config) -> tuple[list[SubjectPlan], Splits]:
     splits = splits_of(cfg, subs)
     out = []
     for sid in subs:
+        if "audio/audio_16k.npy" not in captures[sid].members():
+            raise InputError(f"export: subject '{sid}': its capture has no audio (ingested with "
+                             f"ingest.audio = \"optional\"); the dataset pairs every frame with speech: "
+                             f"add the capture's audio.wav or leave the subject out")
         a = meshes[sid].attrs
         first, n_mesh = int(a.get("first_frame", 0)), int(a["n_frames"])
         cap = captures[sid].attrs

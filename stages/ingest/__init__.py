@@ -10,15 +10,17 @@ Input: the raw capture folder (docs/capture-format.md): ``capture.json``,
   or ``null`` for a dropped frame (raw files are referenced by BLAKE3 digest, not
   copied, unless ``copy_raw``);
 - ``audio/original.wav`` (the recording, by reference), ``audio/audio_16k.npy``
-  (float32 mono 16 kHz, for speech encoders), ``capture.json``;
+  (float32 mono 16 kHz, for speech encoders), ``capture.json``; with ``audio =
+  "optional"`` and no audio file (stills, photographs) neither audio member is written;
 - attrs: fps, n_frames, resolution, cameras, missing_cameras, transfer, bit_depth,
-  audio sample rate / channels / offset.
+  audio sample rate / channels / offset (``audio: null`` without audio).
 
 Rules (each failure names the camera, the frame and the rule): every declared camera
 present (unless ``min_cameras`` allows fewer), the same frame count everywhere save the
 declared dropped frames, every frame decodable at the declared resolution, audio 48 kHz
 (1-2 channels, 16/24-bit) whose duration after the offset matches frame_count / fps
-within ``AUDIO_SYNC_TOLERANCE_FRAMES``.
+within ``AUDIO_SYNC_TOLERANCE_FRAMES`` (an audio file that is there is checked the same
+whether ``audio`` is "required" or "optional").
 """
 
 from __future__ import annotations
@@ -56,12 +58,18 @@ class Config:
     sample_rate: int = field_doc(48000, "expected audio sample rate in Hz")
     chunk_frames: int = field_doc(CHUNK_FRAMES, "frames per index chunk")
     thumbnails: int = field_doc(256, "width of the per-camera thumbnails in the QA contact sheet")
+    audio: str = field_doc("required", "'required': the capture must have its audio file; "
+                                       "'optional': a capture without one (stills, photographs) "
+                                       "is indexed without audio, and the stages that need audio "
+                                       "(export) refuse it, naming the subject")
 
     def __post_init__(self) -> None:
         if self.decode not in ("full", "header"):
             raise ValueError(f"decode: expected 'full' or 'header', found '{self.decode}'")
         if self.min_cameras < 0 or self.chunk_frames < 1:
             raise ValueError("min_cameras must be >= 0 and chunk_frames >= 1")
+        if self.audio not in ("required", "optional"):
+            raise ValueError(f"audio: expected 'required' or 'optional', found '{self.audio}'")
 
 
 @dataclass
@@ -292,7 +300,10 @@ def _audio(raw, L: Layout, cfg: Config):
 
     rel, offset = _audio_meta(L.meta, f"{raw.location}/capture.json")
     if not raw.exists(rel):
-        raise InputError(f"{raw.location}/{rel}: audio file missing")
+        if cfg.audio == "optional":
+            return None
+        raise InputError(f"{raw.location}/{rel}: audio file missing (a capture without audio: "
+                         f"set ingest.audio = \"optional\")")
     samples, sr, depth = read_wav(raw.read_bytes(rel), f"{raw.location}/{rel}")
     if sr != cfg.sample_rate:
         raise InputError(f"{raw.location}/{rel}: sample rate {sr} Hz, expected {cfg.sample_rate} Hz")
@@ -315,13 +326,15 @@ def finalize(inputs, cfg: Config, chunks) -> Result:
 
     raw = inputs["capture"]
     L = layout(raw, cfg)
-    rel, samples, sr, depth, offset, diff = _audio(raw, L, cfg)
+    audio = _audio(raw, L, cfg)
+    rel, samples, sr, depth, offset, diff = audio if audio is not None else (None,) * 6
     out = Result(schema="capture_index", attrs={
         "fps": L.fps, "n_frames": L.n_frames, "resolution": [L.width, L.height],
         "cameras": L.cameras, "missing_cameras": L.missing,
         "transfer": L.meta.get("transfer", "srgb"), "bit_depth": int(L.meta.get("bit_depth", 8)),
-        "audio": {"sample_rate": sr, "channels": int(samples.shape[1]), "bit_depth": depth,
-                  "offset_samples": offset, "samples": int(samples.shape[0])},
+        "audio": None if audio is None else {
+            "sample_rate": sr, "channels": int(samples.shape[1]), "bit_depth": depth,
+            "offset_samples": offset, "samples": int(samples.shape[0])},
         "subject": L.meta.get("subject", ""), "chunk_frames": cfg.chunk_frames,
     })
     cams = {}
@@ -335,28 +348,34 @@ def finalize(inputs, cfg: Config, chunks) -> Result:
     chunk_list = [[c.manifest["provenance"]["chunk"][0], c.manifest["provenance"]["chunk"][1],
                    f"index/{c.manifest['provenance']['chunk'][0]:06d}.json"] for c in chunks]
     out.json("index.json", {"cameras": cams, "chunks": chunk_list})
-    if cfg.copy_raw:
+    if audio is not None and cfg.copy_raw:
         out.file("audio/original.wav", raw.read_bytes(rel))
-    else:
+    elif audio is not None:
         out.ref("audio/original.wav", raw.digest(rel), raw.size(rel))
     out.ref("capture.json", raw.digest("capture.json"), raw.size("capture.json"))
-    # audio sample s belongs to frame floor(s * fps / sr); keep the part from frame 0 on
-    a16 = to_16k_mono(samples[offset:] if offset >= 0 else np.pad(samples, ((-offset, 0), (0, 0))), sr)
-    out.array("audio/audio_16k.npy", a16, units="linear PCM [-1, 1], 16 kHz")
+    if audio is not None:
+        # audio sample s belongs to frame floor(s * fps / sr); keep the part from frame 0 on
+        a16 = to_16k_mono(samples[offset:] if offset >= 0 else np.pad(samples, ((-offset, 0), (0, 0))), sr)
+        out.array("audio/audio_16k.npy", a16, units="linear PCM [-1, 1], 16 kHz")
     n_dropped = sum(len(v) for v in L.dropped.values())
     out.metric("cameras", len(L.cameras), threshold=float(len(L.cameras) + len(L.missing)),
                compare=">=", headline=True, label="cameras present")
     out.metric("frames", L.n_frames, headline=True)
     out.metric("duration_s", round(L.n_frames / L.fps, 4), unit="s")
     out.metric("dropped_frames", n_dropped, label="dropped frames (all cameras)")
-    out.metric("audio_video_diff_frames", round(diff, 4), threshold=AUDIO_SYNC_TOLERANCE_FRAMES,
-               unit="frames", label="audio minus video duration", headline=True)
+    if audio is None:
+        out.metric("audio", "none", label="no audio file (ingest.audio = optional): stills; "
+                                          "the export refuses this subject", headline=True)
+    else:
+        out.metric("audio_video_diff_frames", round(diff, 4), threshold=AUDIO_SYNC_TOLERANCE_FRAMES,
+                   unit="frames", label="audio minus video duration", headline=True)
     out.table("cameras", [{"camera": c, "storage": cams[c]["kind"], "dropped": len(L.dropped[c]),
                            "status": "present"} for c in L.cameras]
               + [{"camera": c, "storage": "", "dropped": "", "status": "MISSING"} for c in L.missing],
               caption="cameras of the capture")
     out.figure("contact_sheet", _contact_sheet(raw, L, cfg), caption="frame 0 of every camera")
-    out.figure("audio", _audio_plot(samples, sr, offset, L), caption="audio waveform with the video span")
+    if audio is not None:
+        out.figure("audio", _audio_plot(samples, sr, offset, L), caption="audio waveform with the video span")
     return out
 
 

@@ -178,3 +178,29 @@ def test_not_a_wav_names_the_file_without_object_ids(tmp_path, store):
         run_stage("ingest", {"capture": cap}, store)
     msg = str(e.value)
     assert "0x" not in msg and "object at" not in msg and "\n" not in msg, msg
+
+
+def test_capture_without_audio(tmp_path, store):
+    """Stills without audio.wav (issue 15, item 11): refused by default with the setting
+    that allows them; with ``audio = "optional"`` indexed without audio members (attrs
+    audio null, an information metric, no sync threshold), the frames as with audio; an
+    audio file that is there is still checked (too short fails with optional too); a bad
+    value of the option is a ConfigError naming it."""
+    from capture_pipeline.errors import ConfigError
+
+    cap = make_capture(tmp_path / "cap", cams=2, frames=3)
+    (cap / "audio.wav").unlink()
+    with pytest.raises(InputError, match=r"cap/audio.wav: audio file missing \(a capture without audio: set "
+                                         r"ingest.audio = \"optional\"\)"):
+        run_stage("ingest", {"capture": cap}, store)
+    v = run_stage("ingest", {"capture": cap}, store, overrides={"ingest": {"audio": "optional"}})
+    assert v.attrs["audio"] is None and v.attrs["n_frames"] == 3
+    assert not any(m.startswith("audio/") for m in v.members()) and "qa/figures/audio.png" not in v.members()
+    m = v.manifest["qa"]["metrics"]
+    assert m["audio"]["value"] == "none" and m["audio"]["ok"] is None and "audio_video_diff_frames" not in m
+    assert (FrameReader(v).read_raw("cam01", 2)[..., 0] == 21).all()
+    short = make_capture(tmp_path / "cap2", frames=6, audio_frames=4)
+    with pytest.raises(InputError, match=r"audio too short"):
+        run_stage("ingest", {"capture": short}, store, overrides={"ingest": {"audio": "optional"}})
+    with pytest.raises(ConfigError, match=r"audio: expected 'required' or 'optional', found 'maybe'"):
+        run_stage("ingest", {"capture": cap}, store, overrides={"ingest": {"audio": "maybe"}})

@@ -177,3 +177,47 @@ def test_texture_command_sets_the_stages_it_runs(root, tmp_path, item):
     assert p.returncode == 2, p.stdout + p.stderr
     assert len(lines) == 1 and "set import_meshes.scale_to_mm=0.001" in lines[0], p.stderr
     assert not (tmp_path / "out").exists()
+
+
+# ---------------------------------------------------------------- 11: stills without audio
+
+def test_capture_without_audio_through_texture(root, tmp_path):
+    """The capture without its audio.wav: texture refuses it by default (the ingest line
+    naming the setting), and with --set ingest.audio=optional textures it to the same
+    texture bytes as the capture with audio."""
+    import shutil
+
+    from capture_pipeline.engine.standalone import COMMAND_LINE
+
+    cap = tmp_path / "stills"
+    shutil.copytree(root / "capture", cap)
+    (cap / "audio.wav").unlink()
+    store = Store(str(tmp_path / "store"))
+    with pytest.raises(InputError, match=r"audio.wav: audio file missing \(a capture without audio: set "
+                                         r"ingest.audio = \"optional\"\)"):
+        run_stage("texture", _raws(root, capture=cap), store, overrides=OV)
+    still = run_stage("texture", _raws(root, capture=cap), store,
+                      overrides={**OV, COMMAND_LINE: {"ingest.audio": "optional"}})
+    ref = run_stage("texture", _raws(root), store, overrides=OV)
+    assert still.bytes("textures/000000.exr") == ref.bytes("textures/000000.exr")
+
+
+def test_export_refuses_a_subject_without_audio():
+    """The export's plan names the subject whose capture was ingested without audio, in one
+    line, before reading anything else of it."""
+    from capture_pipeline.engine.stage import Inputs
+    from stages.export import Config
+    from stages.export.run import plans
+
+    class View:
+        def __init__(self, members):
+            self._m = members
+
+        def members(self):
+            return list(self._m)
+
+    ins = Inputs({"meshes/s1": View([]), "textures/s1": View([]),
+                  "capture/s1": View(["index.json", "capture.json"])})
+    with pytest.raises(InputError, match=r"^export: subject 's1': its capture has no audio \(ingested with "
+                                         r"ingest.audio = \"optional\"\); .*leave the subject out$"):
+        plans(ins, Config())
