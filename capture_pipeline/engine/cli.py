@@ -311,7 +311,7 @@ def _parse_set(items: Optional[List[str]], stage: str) -> dict:
 
 
 def _standalone(stage: str, raws: dict, out: Optional[Path], store: Optional[str],
-                overrides: dict, force: bool = False) -> None:
+                overrides: dict, force: bool = False, exclude: tuple[str, ...] = ()) -> None:
     from capture_pipeline.engine.events import EventLog
     from capture_pipeline.engine.executors import make_executor
     from capture_pipeline.engine.standalone import run_standalone
@@ -335,7 +335,7 @@ def _standalone(stage: str, raws: dict, out: Optional[Path], store: Optional[str
     if out is not None:
         from capture_pipeline.report.html import render_single
 
-        files = do_checkout(view, out)
+        files = do_checkout(view, out, exclude=exclude)
         page = page_for(st, "subject" if runner.stages[stage].level == "subject" else "rig",
                         "adhoc", stage, "done", view.id)
         idx = render_single(page, out / "report")
@@ -365,6 +365,9 @@ def texture(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (C
             gt_textures: Optional[Path] = typer.Option(
                 None, "--gt-textures", help="ground-truth textures <frame>.exr (synthetic captures' gt/textures):"
                 " adds an error map and PSNR/SSIM to the report"),
+            texel_map: bool = typer.Option(False, "--texel-map", help="also write the shared texel map "
+                                           "texel_map.npz under OUT (55 MB at 2048, 207 MB at 4096; it "
+                                           "stays in the store either way)"),
             store: Optional[str] = StoreOpt, set_: Optional[List[str]] = SetOpt):
     """Project the views into the template's UV layout for every frame."""
     ov = _parse_set(set_, "texture")
@@ -374,7 +377,7 @@ def texture(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (C
     if frames is not None:
         t["frames"] = _frames(frames)
     raws = {"capture": capture_dir, "rig_dir": rig, "meshes": meshes, "gt_textures": gt_textures}
-    _standalone("texture", raws, out, store, ov)
+    _standalone("texture", raws, out, store, ov, exclude=() if texel_map else ("texel_map.npz",))
 
 
 def _frames(frames: Optional[str]) -> Optional[list]:

@@ -45,9 +45,10 @@ def _rel(name: str, entry: dict, what: str) -> PurePosixPath:
 
 
 def checkout(view: StoredArtifact, out_dir: str | os.PathLike, include_qa: bool = True,
-             label: str | None = None) -> list[Path]:
+             label: str | None = None, exclude: tuple[str, ...] = ()) -> list[Path]:
     """Write the members (verified) and ``manifest.json`` under ``out_dir``; ``label``
-    (a ref name) is how errors name the artifact.  Returns the files written."""
+    (a ref name) is how errors name the artifact; members named in ``exclude`` are left
+    out (the manifest still lists them).  Returns the files written."""
     out = Path(out_dir).absolute()
     if out.exists() and not out.is_dir():
         raise ConfigError(f"checkout: '{out}' exists and is not a folder")
@@ -57,7 +58,7 @@ def checkout(view: StoredArtifact, out_dir: str | os.PathLike, include_qa: bool 
     try:
         rels = []
         for name, e in sorted(view.manifest["members"].items()):
-            if not include_qa and name.startswith("qa/"):
+            if (not include_qa and name.startswith("qa/")) or name in exclude:
                 continue
             rel = _rel(name, e, view.what(name, label))
             p = stage / rel

@@ -221,3 +221,37 @@ def test_export_refuses_a_subject_without_audio():
     with pytest.raises(InputError, match=r"^export: subject 's1': its capture has no audio \(ingested with "
                                          r"ingest.audio = \"optional\"\); .*leave the subject out$"):
         plans(ins, Config())
+
+
+# ---------------------------------------------------------------- 15: texel map only when asked
+
+def test_texel_map_written_only_when_asked(root, tmp_path):
+    """`capture-pipeline texture ... --out OUT` writes the textures but not the shared
+    texel map (its manifest still lists the reference); `--texel-map` writes it too, and
+    it is the map the stage used: its resolution, and its texels those of
+    geometry.texel_map for the layout."""
+    import os
+    import subprocess
+    import sys
+
+    from capture_pipeline.geometry.texel_map import build_texel_map
+    from capture_pipeline.schemas.mesh_sequence import MeshSequence
+    from tests.conftest import ROOT
+
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    args = [sys.executable, "-m", "capture_pipeline.cli", "texture", str(root / "capture"),
+            "--rig", str(root / "gt" / "rig.json"), "--meshes", str(root / "gt" / "meshes"),
+            "--store", str(tmp_path / "store"), "--resolution", "512"]
+    p = subprocess.run(args + ["--out", str(tmp_path / "a")], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=600)
+    assert p.returncode == 0, p.stderr
+    a = tmp_path / "a"
+    assert (a / "textures" / "000000.exr").is_file() and not (a / "texel_map.npz").exists()
+    assert "texel_map.npz" in json.loads((a / "manifest.json").read_text())["members"]
+    p = subprocess.run(args + ["--out", str(tmp_path / "b"), "--texel-map"], capture_output=True, text=True,
+                       env=env, cwd=ROOT, timeout=600)
+    assert p.returncode == 0 and "cache hit" in p.stdout, p.stdout + p.stderr
+    with np.load(tmp_path / "b" / "texel_map.npz") as z:
+        texel = z["texel"]
+    ms = MeshSequence(run_stage("import_meshes", {"meshes": root / "gt" / "meshes"}, Store(str(tmp_path / "store"))))
+    assert np.array_equal(texel, build_texel_map(ms.uvs, ms.face_uvs, 512, 4).texel)
