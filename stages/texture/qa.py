@@ -5,6 +5,7 @@ the chunk, while its planes are in memory), and the report's metrics and figures
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import cv2
@@ -83,7 +84,7 @@ def qa_frame(res: Result, planes: np.ndarray, tm: TexelMap, inside: np.ndarray,
     # a tiny texture or capture can leave no seam sample or no fully covered texel: the
     # measure is then not defined (NaN; inf from overflowing texels), stored as null and shown as not measured
     res.json("qa/frame.json", finite_json({"frame": f, "seam": sr, "interior_step": step}))
-    for name, (u, v) in CROPS.items():
+    for name, (u, v) in crop_centres(ms.faces, ms.uvs, ms.face_uvs).items():
         res.array(f"qa/crops/{name}.npy", crop(planes, u, v, 256).astype(np.float16),
                   units="linear RGB")
 
@@ -123,7 +124,8 @@ def gather(chunks: list, qa: int, want_exr: bool) -> Gathered:
             qa_stats = st[qa - start].astype(np.float32)
             qa_dom = c.array(f"dominant/{start:06d}.npy")[qa - start]
             qa_json = c.json("qa/frame.json")
-            crops = {n: c.array(f"qa/crops/{n}.npy") for n in CROPS}
+            crops = {m[len("qa/crops/"):-len(".npy")]: c.array(m) for m in sorted(c.members())
+                     if m.startswith("qa/crops/")}
             if want_exr and f"textures/{qa:06d}.exr" in c.members():
                 exr = c.bytes(f"textures/{qa:06d}.exr")
     return Gathered(n, fsum, fsq, qa_stats, qa_dom, qa_json, crops, exr)
@@ -168,8 +170,12 @@ def report(res: Result, g: Gathered, qa: int, tm: TexelMap, lay: Layout, gt_dir=
     res.metric("interior_step", qa_json["interior_step"], unit="linear",
                label="mean step between neighbouring fully covered texels (all islands)")
     for name, img in g.crops.items():
+        k = name[len("island"):]
+        what = ({"1": "the largest UV island", "2": "the 2nd largest UV island",
+                 "3": "the 3rd largest UV island"}.get(k, f"UV island {k}") if name.startswith("island")
+                else f"template region {REGION_CROPS.get(name, CHEEK_REGION)}")
         res.figure(f"crop_{name}", encode_png(to_srgb8(img.astype(np.float32))),
-                   caption=f"100% crop ({name}) of frame {qa}")
+                   caption=f"100% crop ({name}: {what}) of frame {qa}")
     if g.exr is not None:  # ground truth given: compare at full resolution
         tex = decode_image(g.exr, ".exr", f"textures/{qa:06d}.exr")
         gt_qa(res, gt_dir, qa, tex, qa_stats, lay.inside.view(bool))
@@ -207,9 +213,104 @@ def gt_qa(res: Result, gt_dir, qa: int, tex: np.ndarray, stats: np.ndarray,
                caption=f"|texture - ground truth| (mean over RGB, linear; white = 0.05) of frame {qa}")
 
 
-#: 100% crop centres (packed UV) in the ICT layout: eye, lips, cheek (from the template's
-#: 68 landmarks).
-CROPS = {"eye": (0.177, 0.717), "lips": (0.25, 0.435), "cheek": (0.153, 0.519)}
+#: 100% crops from the template's region labels: crop name -> region (the bundled ICT
+#: template's names); ``cheek`` (:data:`CHEEK_REGION`, the face's skin outside the named
+#: parts) is taken where that region is nearest the midpoint of the eye and lips crops.
+REGION_CROPS = {"eye": "eyelid_L", "lips": "lips"}
+CHEEK_REGION = "face"
+#: Crops of a layout without region labels: its largest UV islands, this many.
+ISLAND_CROPS = 3
+
+
+def _face_centres(uvs: np.ndarray, face_uvs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(F, 2)`` UV centroids and ``(F,)`` UV areas of the faces."""
+    t = np.asarray(uvs, np.float64)[np.asarray(face_uvs)]
+    e1, e2 = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    return t.mean(axis=1), 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
+def _centre_of(centres: np.ndarray, areas: np.ndarray, sel: np.ndarray) -> tuple[float, float]:
+    """The UV centroid of the selected face nearest the selection's area-weighted mean
+    centroid (on the region even where it is not convex, e.g. the lips around the mouth)."""
+    c, a = centres[sel], areas[sel]
+    mean = (c * a[:, None]).sum(axis=0) / max(a.sum(), 1e-30)
+    k = int(np.argmin(((c - mean) ** 2).sum(axis=1)))
+    return float(c[k, 0]), float(c[k, 1])
+
+
+def template_regions(faces: np.ndarray, uvs: np.ndarray, face_uvs: np.ndarray):
+    """``(regions (V,), region_names)`` of the bundled template when the mesh is in its
+    topology and UV layout (faces and face_uvs equal, UVs within 1e-5), else None."""
+    from capture_pipeline.exchange.template import default_template
+
+    t = _default_geometry()
+    if t is None or t[0].shape != faces.shape or t[1].shape != uvs.shape:
+        return None
+    if not (np.array_equal(t[0], faces) and np.array_equal(t[2], face_uvs)
+            and np.abs(t[1] - uvs).max() <= 1e-5):
+        return None
+    tpl = default_template()
+    return tpl.regions, tpl.region_names
+
+
+def _default_geometry():
+    """The bundled template's ``(faces, uvs, face_uvs)`` from its mesh member (cheap: the
+    full template is read only when a layout matches it)."""
+    from capture_pipeline.exchange.template import DEFAULT_TEMPLATE
+
+    p = Path(DEFAULT_TEMPLATE) / "mesh.npz"
+    if not p.is_file():
+        return None
+    with np.load(p) as z:
+        if not {"faces", "uvs", "face_uvs"} <= set(z.files):
+            return None
+        return z["faces"], z["uvs"], z["face_uvs"]
+
+
+def uv_islands(uvs: np.ndarray, face_uvs: np.ndarray) -> np.ndarray:
+    """``(F,)`` int island label of each face: faces sharing a UV vertex are one island
+    (connected components of the UV vertex graph)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    fu = np.asarray(face_uvs, np.int64)
+    n = len(uvs)
+    a = np.concatenate([fu[:, 0], fu[:, 1]])
+    b = np.concatenate([fu[:, 1], fu[:, 2]])
+    g = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    return lab[fu[:, 0]]
+
+
+def crop_centres(faces: np.ndarray, uvs: np.ndarray, face_uvs: np.ndarray) -> dict[str, tuple[float, float]]:
+    """Crop name -> packed UV centre for the QA's 100% crops: from the template's region
+    labels (:data:`REGION_CROPS`, :data:`CHEEK_REGION`) when the layout is the bundled
+    template's, else the
+    :data:`ISLAND_CROPS` largest UV islands by area (``island1`` the largest), each at the
+    face nearest its area-weighted centre (:func:`_centre_of`)."""
+    faces, face_uvs = np.asarray(faces), np.asarray(face_uvs)
+    uvs = np.asarray(uvs, np.float32)
+    centres, areas = _face_centres(uvs, face_uvs)
+    labelled = template_regions(faces, uvs, face_uvs)
+    if labelled is not None:
+        regions, names = labelled
+
+        def region(name):
+            return (regions[faces] == names.index(name)).all(axis=1) if name in names else np.zeros(len(faces), bool)
+
+        out = {n: _centre_of(centres, areas, region(r)) for n, r in REGION_CROPS.items() if region(r).any()}
+        cheek = region(CHEEK_REGION)
+        if "eye" in out and "lips" in out and cheek.any():
+            mid = (np.asarray(out["eye"]) + np.asarray(out["lips"])) / 2
+            c = centres[cheek]
+            k = int(np.argmin(((c - mid) ** 2).sum(axis=1)))
+            out["cheek"] = (float(c[k, 0]), float(c[k, 1]))
+        if out:
+            return out
+    lab = uv_islands(uvs, face_uvs)
+    area = np.bincount(lab, weights=areas)
+    order = np.argsort(-area, kind="stable")[:ISLAND_CROPS]
+    return {f"island{i + 1}": _centre_of(centres, areas, lab == k) for i, k in enumerate(order) if area[k] > 0}
 
 
 def crop(planes: np.ndarray, u: float, v: float, size: int) -> np.ndarray:

@@ -255,3 +255,63 @@ def test_texel_map_written_only_when_asked(root, tmp_path):
         texel = z["texel"]
     ms = MeshSequence(run_stage("import_meshes", {"meshes": root / "gt" / "meshes"}, Store(str(tmp_path / "store"))))
     assert np.array_equal(texel, build_texel_map(ms.uvs, ms.face_uvs, 512, 4).texel)
+
+
+# ---------------------------------------------------------------- 13: QA crops from the layout
+
+def _squares(boxes):
+    """Each box (u0, v0, u1, v1) as one UV island of two triangles (faces = face_uvs)."""
+    uvs, fu = [], []
+    for u0, v0, u1, v1 in boxes:
+        k = len(uvs)
+        uvs += [(u0, v0), (u1, v0), (u1, v1), (u0, v1)]
+        fu += [(k, k + 1, k + 2), (k, k + 2, k + 3)]
+    return np.asarray(uvs, np.float32), np.asarray(fu, np.int32)
+
+
+def test_crops_of_a_layout_without_regions_are_its_largest_islands():
+    """Four square islands of areas 0.25, 0.04, 0.09, 0.01 (not the template's layout): the
+    crops are island1..3 = the squares of area 0.25, 0.09, 0.04, in that order, each centred
+    on one of its two triangles' centroids (both are equally near the square's centre):
+    (u0 + 2w/3, v0 + w/3) or (u0 + w/3, v0 + 2w/3)."""
+    from stages.texture.qa import crop_centres, uv_islands
+
+    boxes = [(0.0, 0.0, 0.5, 0.5), (0.6, 0.0, 0.8, 0.2), (0.6, 0.6, 0.9, 0.9), (0.0, 0.9, 0.1, 1.0)]
+    uvs, fu = _squares(boxes)
+    assert uv_islands(uvs, fu).tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+    got = crop_centres(fu.copy(), uvs, fu)
+    assert list(got) == ["island1", "island2", "island3"]
+    for k, (u0, v0, u1, _) in zip(got, (boxes[0], boxes[2], boxes[1])):
+        w = u1 - u0
+        near = [np.hypot(got[k][0] - a, got[k][1] - b) for a, b in
+                ((u0 + 2 * w / 3, v0 + w / 3), (u0 + w / 3, v0 + 2 * w / 3))]
+        assert min(near) < 1e-6, (k, got[k])
+
+
+def test_crops_of_the_template_layout_lie_on_their_regions(root, tmp_path):
+    """The template's layout (the simulator's meshes): crops eye, lips, cheek, each centred
+    on a face of its region (eyelid_L, lips, face: the region of the texel at the centre);
+    through the stage's QA they are written as qa/crops/<name>.npy."""
+    from capture_pipeline.engine.stage import Result
+    from capture_pipeline.exchange.template import default_template
+    from capture_pipeline.geometry.texel_map import build_texel_map
+    from capture_pipeline.schemas.mesh_sequence import MeshSequence
+    from stages.texture.qa import crop_centres, qa_frame
+
+    t = default_template()
+    c = crop_centres(t.faces, t.uvs, t.face_uvs)
+    assert list(c) == ["eye", "lips", "cheek"]
+    R = 1024
+    tm = build_texel_map(t.uvs, t.face_uvs, R, 0)
+    tri = tm.scatter(np.asarray(tm.tri, np.int64), fill=-1)
+    for name, region in (("eye", "eyelid_L"), ("lips", "lips"), ("cheek", "face")):
+        u, v = c[name]
+        f = tri[int((1 - v) * R), int(u * R)]
+        assert f >= 0 and (t.regions[t.faces[f]] == t.region_names.index(region)).all(), name
+    ms = MeshSequence(run_stage("import_meshes", {"meshes": root / "gt" / "meshes"}, Store(str(tmp_path / "s"))))
+    tm = build_texel_map(ms.uvs, ms.face_uvs, 512, 4)
+    planes = np.ones((4, 512, 512), np.float16)
+    res = Result(schema="texture")
+    qa_frame(res, planes, tm, tm.scatter(np.asarray(tm.inside, bool), fill=False), ms, 0)
+    crops = sorted(m for m in res._members if m.startswith("qa/crops/"))
+    assert crops == ["qa/crops/cheek.npy", "qa/crops/eye.npy", "qa/crops/lips.npy"]
