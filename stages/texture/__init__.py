@@ -77,6 +77,13 @@ class Config:
     detail_min_ratio: float = field_doc(
         0.25, "high-band views whose weight at a texel is below this fraction of the best "
              "view's are skipped there (each costs a 16-tap sample at full resolution)")
+    outlier_rel: float = field_doc(
+        0.2, "per texel with 3+ seeing views, a view whose low-band colour differs from the "
+             "views' weighted medoid by more than this (L1 over the medoid's L1) loses weight "
+             "smoothly, all of it at twice this, in both bands (halos of wrong geometry, "
+             "reflections); 0 disables")
+    outlier_floor: float = field_doc(0.02, "linear level added per channel to the medoid in the "
+                                           "outlier test, so noise in dark texels is not an outlier")
     cubic: bool = field_doc(True, "sample the full-resolution images (high band) bicubically "
                                   "(OpenCV a = -0.75) instead of bilinearly: bilinear "
                                   "interpolation is a low-pass that cost 4.8 dB on the bench")
@@ -111,6 +118,9 @@ class Config:
                             or not 0 <= self.frames[0] < self.frames[1]):
             raise ValueError(f"frames must be empty or [A, B] with integers 0 <= A < B, "
                              f"got {list(self.frames)}")
+        if self.outlier_rel < 0 or self.outlier_floor < 0:
+            raise ValueError(f"outlier_rel and outlier_floor must be >= 0, got {self.outlier_rel}, "
+                             f"{self.outlier_floor}")
         if not 0 <= self.min_projected <= 1:
             raise ValueError(f"min_projected must be in [0, 1], got {self.min_projected}")
 

@@ -289,9 +289,10 @@ def texture_frame(mesh: FrameMesh, views: FrameViews, cfg: "Config", memo=None) 
     """Texture one frame from its mesh and its images (``views``, from :func:`frame_views`,
     reading already; closed here).  The steps, each timed into ``FrameTexture.timings``:
     the texel maps (``memo``: the stage's ``inputs.memo``), positions and normals on the geometry
-    grid, a weight and pixel position per view and grid texel (visibility), the best views
-    per texel, the low band (as each view's images arrive), then every full-resolution
-    texel in one compose pass (sampling)."""
+    grid, a weight and pixel position per view and grid texel (visibility), the low band
+    (as each view's images arrive), the views that disagree with the others down-weighted
+    (:func:`stages.texture.kernels.reject_outliers`), the best views per texel, then every
+    full-resolution texel in one compose pass (sampling)."""
     from stages.texture.compose import copy_gutter
     from stages.texture.kernels import top_views
 
@@ -308,17 +309,23 @@ def texture_frame(mesh: FrameMesh, views: FrameViews, cfg: "Config", memo=None) 
         vw = _weigh_views(verts, faces, P, Nrm, gtexel, views.cams, cfg, gm.resolution)
         timings["visibility"] += time.perf_counter() - t0
 
-        t0 = time.perf_counter()
         V = len(views.cams)
         K = min(cfg.detail_views, V) if cfg.band_level > 0 else 0
+        colour = _colour_matrices(views.cams, views.bgr)
+        low = _low_band(views, vw, colour, cfg, K, gm.resolution, timings)
+
+        t0 = time.perf_counter()
+        if K > 0 and cfg.outlier_rel > 0:  # views that disagree lose their weight, both bands
+            from stages.texture.kernels import reject_outliers
+
+            GG = gm.resolution ** 2
+            reject_outliers(vw.weight, low.samples.reshape(V, GG, 3), colour, cfg.outlier_rel,
+                            cfg.outlier_floor, low.num, low.den)
         topi, _, count_d, wsum_d = top_views(vw.weight, max(K, 1))
         dominant = topi[0][gtexel]
         view_count, weight_sum = count_d[gtexel], wsum_d[gtexel]
         topi = topi[:K]
-        colour = _colour_matrices(views.cams, views.bgr)
         timings["blending"] += time.perf_counter() - t0
-
-        low = _low_band(views, vw, colour, cfg, K, gm.resolution, timings)
 
         t0 = time.perf_counter()
         low_d, cover_d = _fill_low_band(low, vw.trust, cfg, gm.resolution)

@@ -160,3 +160,99 @@ def top_views(W: np.ndarray, k: int):
     wsum = np.empty(n, np.float32)
     _top_views(np.ascontiguousarray(W, np.float32), k, topi, topw, count, wsum)
     return topi, topw, count, wsum
+
+
+@njit(cache=True, inline="always")
+def _common(colour, S, v, i, ch):
+    # channel ch of view v's sample at texel i in the common space: M_v[ch] . [s; 1]
+    return (colour[v, ch, 0] * S[v, i, 0] + colour[v, ch, 1] * S[v, i, 1]
+            + colour[v, ch, 2] * S[v, i, 2] + colour[v, ch, 3])
+
+
+@njit(cache=True, parallel=True)
+def _reject_outliers(W, S, colour, tau, floor, num, den, kept):
+    # per texel: the seeing views' low-band colours c_v = M_v [s_v; 1]; their weighted
+    # medoid m (the view minimising sum_u w_u |c_u - c_v|_1); each view's weight times
+    # 1 - smoothstep((d - tau) / tau), d = |c_v - m|_1 / (|m|_1 + 3 floor)
+    V, n = W.shape
+    one = np.float32(1)
+    for i in prange(n):
+        seen = np.empty(V, np.int32)
+        c = np.empty((V, 3), np.float32)
+        cnt = 0
+        for v in range(V):
+            if W[v, i] > 0:
+                seen[cnt] = v
+                for ch in range(3):
+                    c[cnt, ch] = _common(colour, S, v, i, ch)
+                cnt += 1
+        kept[i] = cnt
+        if cnt < 3:
+            continue
+        best = 0
+        best_cost = np.float32(np.inf)
+        for a in range(cnt):
+            cost = np.float32(0)
+            for u in range(cnt):
+                if u != a:
+                    cost += W[seen[u], i] * (abs(c[u, 0] - c[a, 0]) + abs(c[u, 1] - c[a, 1])
+                                             + abs(c[u, 2] - c[a, 2]))
+            if cost < best_cost:
+                best_cost = cost
+                best = a
+        scale = one / (abs(c[best, 0]) + abs(c[best, 1]) + abs(c[best, 2]) + np.float32(3) * floor)
+        changed = False
+        for u in range(cnt):
+            d = (abs(c[u, 0] - c[best, 0]) + abs(c[u, 1] - c[best, 1]) + abs(c[u, 2] - c[best, 2])) * scale
+            if d > tau:
+                W[seen[u], i] *= one - smoothstep1((d - tau) / tau)
+                changed = True
+        if not changed:
+            continue
+        # the low band again from the kept weights (unchanged texels keep their sums' bits)
+        nr = ng = nb = s = np.float32(0)
+        k = 0
+        for u in range(cnt):
+            w = W[seen[u], i]
+            if not w > 0:
+                continue
+            k += 1
+            s += w
+            nr += w * c[u, 0]
+            ng += w * c[u, 1]
+            nb += w * c[u, 2]
+        num[i, 0] = nr
+        num[i, 1] = ng
+        num[i, 2] = nb
+        den[i] = s
+        kept[i] = k
+
+
+def reject_outliers(W: np.ndarray, S: np.ndarray, colour: np.ndarray, tau: float, floor: float,
+                    num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """Views that disagree at a texel lose their weight there, in place.
+
+    ``W (V, N)`` float32 view weights (0 = unseen), ``S (V, N, 3)`` float32 each view's
+    low-band sample (camera RGB), ``colour (V, 3, 4)`` camera -> common linear RGB;
+    ``num (N, 3)`` / ``den (N,)`` the low band's weighted sums, rewritten where a weight
+    changed.  Per texel with three or more seeing views: the robust centre is the views'
+    weighted medoid in common RGB (L1); a view whose colour is further from it than
+    ``tau`` relative (L1 distance over the centre's L1 norm plus ``3 floor``) keeps
+    ``1 - smoothstep((d - tau) / tau)`` of its weight (none beyond ``2 tau``).  A view that
+    sees a texel through an occluder's wrongly placed silhouette, or a reflection, is
+    one of few.  After the photo-consistency check of Waechter, Moehrle and Goesele, "Let
+    There Be Color! Large-Scale Texturing of 3D Reconstructions" (ECCV 2014, sec. 3.1:
+    views whose colour lies far from the views' mode are dropped, per face, by mean shift);
+    here per texel, with the weighted medoid as the mode and a soft cut.
+    Returns ``(N,)`` uint8: the views keeping weight at each texel."""
+    V, N = W.shape
+    if S.shape != (V, N, 3) or colour.shape != (V, 3, 4) or num.shape != (N, 3) or den.shape != (N,):
+        raise ValueError(f"reject_outliers: W {W.shape}, S {S.shape}, colour {colour.shape}, num "
+                         f"{num.shape}, den {den.shape} must be (V, N), (V, N, 3), (V, 3, 4), (N, 3), (N,)")
+    for a in (W, S, num, den):
+        if a.dtype != np.float32 or not a.flags.c_contiguous:
+            raise ValueError("reject_outliers: W, S, num, den must be C-contiguous float32")
+    kept = np.zeros(N, np.uint8)
+    _reject_outliers(W, S, np.ascontiguousarray(colour, np.float32), np.float32(tau),
+                     np.float32(floor), num, den, kept)
+    return kept
