@@ -25,7 +25,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 
 StoreOpt = typer.Option(None, "--store", help="store folder or s3:// URL (default: workspace's, or "
                         "$CAPTURE_PIPELINE_STORE, or ~/.cache/capture-pipeline/store)")
-SetOpt = typer.Option(None, "--set", help="config KEY=VALUE")
+SetOpt = typer.Option(None, "--set", help="config KEY=VALUE (the command's stage, or the one stage it runs "
+                                           "that has KEY) or STAGE.KEY=VALUE for any stage the command runs")
 
 
 def _echo(msg: str) -> None:
@@ -289,10 +290,15 @@ def list_stages():
 
 # ------------------------------------------------------------------ stages on their own
 def _parse_set(items: Optional[List[str]], stage: str) -> dict:
+    """``--set KEY=VALUE`` / ``--set STAGE.KEY=VALUE`` items (TOML values, else strings),
+    kept as given for :func:`capture_pipeline.engine.standalone.resolve_settings`, which
+    places each in the stage it configures once the command's stages are known."""
+    from capture_pipeline.engine.standalone import COMMAND_LINE
+
     out: dict = {}
     for it in items or []:
         if "=" not in it:
-            raise ConfigError(f"--set {it}: expected KEY=VALUE")
+            raise ConfigError(f"--set {it}: expected KEY=VALUE or STAGE.KEY=VALUE")
         k, v = it.split("=", 1)
         try:
             import tomllib
@@ -301,11 +307,11 @@ def _parse_set(items: Optional[List[str]], stage: str) -> dict:
         except Exception:
             val = v
         out[k.strip()] = val
-    return {stage: out} if out else {}
+    return {COMMAND_LINE: out} if out else {}
 
 
 def _standalone(stage: str, raws: dict, out: Optional[Path], store: Optional[str],
-                overrides: dict, force: bool = False) -> None:
+                overrides: dict, force: bool = False, exclude: tuple[str, ...] = ()) -> None:
     from capture_pipeline.engine.events import EventLog
     from capture_pipeline.engine.executors import make_executor
     from capture_pipeline.engine.standalone import run_standalone
@@ -329,7 +335,7 @@ def _standalone(stage: str, raws: dict, out: Optional[Path], store: Optional[str
     if out is not None:
         from capture_pipeline.report.html import render_single
 
-        files = do_checkout(view, out)
+        files = do_checkout(view, out, exclude=exclude)
         page = page_for(st, "subject" if runner.stages[stage].level == "subject" else "rig",
                         "adhoc", stage, "done", view.id)
         idx = render_single(page, out / "report")
@@ -359,6 +365,9 @@ def texture(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (C
             gt_textures: Optional[Path] = typer.Option(
                 None, "--gt-textures", help="ground-truth textures <frame>.exr (synthetic captures' gt/textures):"
                 " adds an error map and PSNR/SSIM to the report"),
+            texel_map: bool = typer.Option(False, "--texel-map", help="also write the shared texel map "
+                                           "texel_map.npz under OUT (55 MB at 2048, 207 MB at 4096; it "
+                                           "stays in the store either way)"),
             store: Optional[str] = StoreOpt, set_: Optional[List[str]] = SetOpt):
     """Project the views into the template's UV layout for every frame."""
     ov = _parse_set(set_, "texture")
@@ -368,7 +377,7 @@ def texture(capture_dir: Path, rig: Path = typer.Option(..., help="rig folder (C
     if frames is not None:
         t["frames"] = _frames(frames)
     raws = {"capture": capture_dir, "rig_dir": rig, "meshes": meshes, "gt_textures": gt_textures}
-    _standalone("texture", raws, out, store, ov)
+    _standalone("texture", raws, out, store, ov, exclude=() if texel_map else ("texel_map.npz",))
 
 
 def _frames(frames: Optional[str]) -> Optional[list]:
