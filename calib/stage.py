@@ -17,6 +17,7 @@ two-half cross-validation (calib.uncertainty) -> colour correction (calib.colour
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,42 +26,103 @@ from calib import colour as col
 from calib import report as rep
 from calib.intrinsics import MODELS
 from calib.solve import CameraFailed, DisconnectedCameras, RigSolution, solve_rig
-from calib.targets import SQUARE_PX_UPSCALE, BoardSpec, detect, imaged_square_px, min_square_px, square_px
+from calib.targets import (
+    SQUARE_PX_UPSCALE,
+    BoardSpec,
+    detect,
+    imaged_square_px,
+    min_square_px,
+    polarity_hint,
+    square_px,
+)
 from calib.uncertainty import projection_difference_implied, projection_uncertainty_frames
 from capture_pipeline import thresholds as TH
 from capture_pipeline.engine.registry import register
 from capture_pipeline.engine.stage import Raw, Result, Stage, field_doc
-from capture_pipeline.errors import InputError
+from capture_pipeline.errors import ConfigError, InputError
 from capture_pipeline.exchange import rig as rigio
 from capture_pipeline.exchange.images import decode_image
 from capture_pipeline.imaging.colour import srgb_encode, to_linear
 
 # VERSION 4: batched BA (same optimum to 1e-11 relative), refit after a last-round view rejection;
 # 3: rig in the session's world frame when session.json has one
-VERSION = "4"
+# 5: cameras / exclude_cameras / min_cameras, board.inverted / two_sided, the marker check on
+# local homographies, absurd solutions failed, colour_missing informational (issue 15)
+VERSION = "5"
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")
 
 
 @dataclass(frozen=True)
 class Config:
     distortion_model: str = field_doc("k1k2p1p2k3", "free distortion terms: " + ", ".join(MODELS))
-    min_corners: int = field_doc(8, "ChArUco detections with fewer corners are rejected")
+    min_corners: int = field_doc(8, "ChArUco detections with fewer corners are rejected (>= 4: a homography "
+                                    "needs 4 points)")
     subpix_half_window: int = field_doc(11, "cornerSubPix half window (px), capped at 0.4 x corner spacing")
     homography_tol: float = field_doc(0.12, "reject a detection whose board->image homography RMS exceeds this "
                                             "fraction of a square")
-    marker_tol: float = field_doc(0.035, "reject when marker corners miss the corners' homography by this fraction "
-                                         "of a square (wrong square/marker size; right specs give <= 0.024, 45 mm "
-                                         "squares on a 40/30 mm board 0.05)")
+    marker_tol: float = field_doc(0.035, "reject when marker corners miss the corners' local board->image map by "
+                                         "this fraction of a square (wrong square/marker size; right specs give "
+                                         "<= 0.024, 45 mm squares on a 40/30 mm board 0.05)")
     view_outlier_factor: float = field_doc(3.0, "drop a board view whose RMS exceeds this x the camera's median "
                                                 "view RMS")
     huber_px: float = field_doc(1.0, "Huber loss knee of the bundle adjustment (px)")
     outlier_px: float = field_doc(5.0, "corners further than this (and 5 robust sigmas) are dropped after the "
                                        "first solve")
-    min_views: int = field_doc(4, "minimum usable board views per camera")
+    min_views: int = field_doc(4, "minimum usable board views per camera (>= 3: Zhang's method needs 3)")
     cross_validate: bool = field_doc(True, "recalibrate on two halves of the board poses and compare projections")
     colour_affine: bool = field_doc(True, "colour correction with an offset column (3x4) instead of 3x3")
     colour_saturation: float = field_doc(0.98, "chart patches with a channel above this linear value are not fitted")
     uncertainty_grid: tuple = field_doc((24, 18), "grid (columns, rows) of the uncertainty / cross-validation maps")
+    cameras: object = field_doc(None, "calibrate only these of session.json's cameras (a list, or names "
+                                      "separated by commas; unset: all)")
+    exclude_cameras: object = field_doc(None, "leave these cameras out (a list, or names separated by commas)")
+    min_cameras: int = field_doc(0, "calibrate what can be calibrated when a camera fails (it is listed as "
+                                    "left out) as long as this many remain; 0 = every camera must calibrate")
+
+    def __post_init__(self) -> None:
+        """Range-check every field: ``ValueError('<field>: expected ..., found ...')``, which
+        the engine turns into one ConfigError line naming the config's origin."""
+        def bad(name, want):
+            raise ValueError(f"{name}: expected {want}, found {getattr(self, name)!r}")
+
+        def number(name, lo, hi, lo_open=False, integer=False):
+            v = getattr(self, name)
+            kind = "an integer" if integer else "a number"
+            if isinstance(v, bool) or not isinstance(v, int if integer else (int, float)) or not math.isfinite(v):
+                bad(name, kind)
+            if (v <= lo if lo_open else v < lo) or v > hi:
+                bad(name, f"{kind} in {'(' if lo_open else '['}{lo:g}, {hi:g}]")
+
+        if self.distortion_model not in MODELS:
+            bad("distortion_model", "one of " + ", ".join(MODELS))
+        number("min_corners", 4, 100000, integer=True)
+        number("subpix_half_window", 1, 64, integer=True)
+        number("homography_tol", 0, 1, lo_open=True)
+        number("marker_tol", 0, 1, lo_open=True)
+        number("view_outlier_factor", 1, 1000)
+        number("huber_px", 0, 1000, lo_open=True)
+        number("outlier_px", 0, 10000, lo_open=True)
+        number("min_views", 3, 100000, integer=True)
+        number("colour_saturation", 0, 1, lo_open=True)
+        number("min_cameras", 0, 100000, integer=True)
+        g = self.uncertainty_grid
+        if not (isinstance(g, (list, tuple)) and len(g) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) and 2 <= v <= 512 for v in g)):
+            bad("uncertainty_grid", "[columns, rows], integers in [2, 512]")
+        object.__setattr__(self, "uncertainty_grid", tuple(g))
+        for name in ("cameras", "exclude_cameras"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            if isinstance(v, str):
+                v = [c.strip() for c in v.split(",") if c.strip()]
+            if not isinstance(v, (list, tuple)) or not all(isinstance(c, str) and c for c in v):
+                bad(name, "a list of camera ids (or names separated by commas)")
+            if len(set(v)) != len(v):
+                bad(name, "each camera once")
+            object.__setattr__(self, name, tuple(v))
+        if self.cameras is not None and not self.cameras:
+            bad("cameras", "at least one camera id")
 
 
 # ---------------------------------------------------------------- session reading
@@ -155,9 +217,15 @@ def _bgr8(lin: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- the stage
 
-def detect_session(folder, session: dict, config: Config):
+def detect_session(folder, session: dict, config: Config, failed: dict | None = None):
     """Detect the board in every image.  Returns dets[cam_index][pose] = (ids, px),
-    the rejected list [(cam, pose, reason)] and per-camera image counts."""
+    the rejected list [(cam, pose, reason)] and per-camera image counts.
+
+    A camera that never sees the board, or in fewer than ``min_views`` images, raises
+    InputError naming it, unless ``failed`` (a dict) is given: then its one-line reason
+    goes into ``failed[cam]`` and its ``dets`` entry is left empty (the min_cameras policy).
+    When the board is not found, the error says whether it is there inverted (a
+    white-on-black print: board.inverted) or mirrored (seen from behind: board.two_sided)."""
     spec: BoardSpec = session["board_spec"]
     cams = session["cameras"]
     W, H = session["resolution"]
@@ -166,21 +234,28 @@ def detect_session(folder, session: dict, config: Config):
     for ci, cam in enumerate(cams):
         files = _images_of(folder, "charuco", cam)
         counts[cam] = len(files)
-        if not files:
-            raise InputError(f"camera {cam}: never sees the board (no images under charuco/{cam}/ in "
-                             f"{folder.location})")
         dets[ci] = {}
+        if not files:
+            why = f"camera {cam}: never sees the board (no images under charuco/{cam}/ in {folder.location})"
+            if failed is None:
+                raise InputError(why)
+            failed[cam] = why
+            continue
         jobs += [(ci, cam, pose, rel) for pose, rel in sorted(files.items())]
 
-    def one(job):
-        ci, cam, pose, rel = job
+    def load(rel, cam):
         img = _decode(folder, rel, cam)
         if img.shape[1] != W or img.shape[0] != H:
             raise InputError(f"camera {cam}: {rel} is {img.shape[1]}x{img.shape[0]}, session.json says {W}x{H}")
         if img.ndim == 3:
             img = np.ascontiguousarray(img[..., :3][..., ::-1])  # RGB -> BGR for OpenCV
-        return detect(img, spec, min_corners=config.min_corners, subpix_half_window=config.subpix_half_window,
-                      homography_tol=config.homography_tol, marker_tol=config.marker_tol)
+        return img
+
+    def one(job):
+        ci, cam, pose, rel = job
+        return detect(load(rel, cam), spec, min_corners=config.min_corners,
+                      subpix_half_window=config.subpix_half_window, homography_tol=config.homography_tol,
+                      marker_tol=config.marker_tol)
 
     # images on two threads (OpenCV releases the GIL); results and the first error are
     # taken in the serial order, so they do not depend on the thread count
@@ -188,35 +263,81 @@ def detect_session(folder, session: dict, config: Config):
 
     with ThreadPoolExecutor(max_workers=2) as pool:
         found = list(pool.map(one, jobs))
+    mirrored = {}
     for (ci, cam, pose, rel), d in zip(jobs, found):
         if d.ok:
             dets[ci][pose] = (d.ids, d.corners)
+            mirrored[cam] = mirrored.get(cam, 0) + int(d.mirrored)
         else:
             rejected.append((cam, pose, d.reason))
-    empty = [cams[c] for c in dets if not dets[c]]
+    session["mirrored_views"] = mirrored
+    seen = [cams[c] for c in dets if counts[cams[c]]]
+    empty = [cams[c] for c in dets if counts[cams[c]] and not dets[c]]
     board = (f"(type {spec.type}, {spec.squares_x}x{spec.squares_y} squares, {spec.dictionary}, "
              f"square {spec.square_mm} mm, marker {spec.marker_mm} mm)")
-    if len(empty) == len(cams):
+
+    def hint(images) -> str:
+        """' the board is there inverted ...' when polarity or side is what is wrong."""
+        by_cam: dict[str, list] = {}
+        for cam, rel in images:
+            by_cam.setdefault(cam, []).append(rel)
+        order = [(cam, r[k]) for k in range(max(map(len, by_cam.values()), default=0))
+                 for cam, r in by_cam.items() if k < len(r)]
+        for cam, rel in order[:SQUARE_SAMPLE_IMAGES]:
+            how = polarity_hint(load(rel, cam), spec)
+            if how is None:
+                continue
+            if how == "inverted":
+                return ("found the board inverted (a white-on-black print): set board.inverted = "
+                        f"{str(not spec.inverted).lower()} in session.json")
+            return (f"found the board {how}: the camera sees it from behind (markers read mirrored); for a "
+                    "transparent or two-sided board set board.two_sided = true"
+                    + (" and board.inverted = " + str(not spec.inverted).lower() if "inverted" in how else "")
+                    + " in session.json, else leave the camera out (exclude_cameras)")
+        return ""
+
+    if seen and len(empty) == len(seen):
         reasons = "; ".join(sorted({r for _, _, r in rejected})[:3])
-        small, note = _square_size_note(folder, spec, (W, H), [(cam, rel) for _, cam, _, rel in jobs], {})
+        imgs = [(cam, rel) for _, cam, _, rel in jobs]
+        flip = hint(imgs)
+        if flip:
+            raise InputError(f"cameras {', '.join(empty)}: the board was not detected in any image: {flip} "
+                             f"(board spec {board}: {reasons})")
+        small, note = _square_size_note(folder, spec, (W, H), imgs, {})
         if small:
             raise InputError(f"cameras {', '.join(empty)}: the board was not detected in any image: {note}; "
                              f"board spec {board}: {reasons}")
         raise InputError(f"cameras {', '.join(empty)}: the board was not detected in any image; check the board spec "
                          f"{board}: {reasons}; {note}")
     for c in dets:
-        if len(dets[c]) < config.min_views:
+        if counts[cams[c]] and len(dets[c]) < config.min_views:
             why = sorted({r for cam, _, r in rejected if cam == cams[c]})
             mine = [(cam, rel) for ci, cam, _, rel in jobs if ci == c]
-            _, note = _square_size_note(folder, spec, (W, H), mine, dets[c])
-            raise InputError(f"camera {cams[c]}: board found in {len(dets[c])} of {counts[cams[c]]} images, need "
-                             f"{config.min_views} ({'; '.join(why[:3]) or 'no reason'}); {note}")
+            flip = hint(mine)
+            _, note = _square_size_note(folder, spec, (W, H), mine, dets[c]) if not flip else (False, flip)
+            msg = (f"camera {cams[c]}: board found in {len(dets[c])} of {counts[cams[c]]} images, need "
+                   f"{config.min_views} ({'; '.join(why[:3]) or 'no reason'}); {note}")
+            if failed is None:
+                raise InputError(msg)
+            failed[cams[c]] = msg
+            dets[c] = {}
     return dets, rejected, counts
 
 
 #: Board images :func:`_square_size_note` measures (spread over the cameras): ~0.1-0.2 s
 #: each at 1/16 scale with the upscaled retries, ~1 s for a 640x480 chessboard not found.
 SQUARE_SAMPLE_IMAGES = 4
+
+
+#: Rejections that mean the board was not found, or too little of it is in frame: not
+#: held against a camera by the detection-fraction metric.
+NOT_FOUND = ("no ChArUco markers found", "too few corners", "markers but no corners", "chessboard found")
+
+
+def failed_check(reason: str) -> bool:
+    """Whether a rejected view's ``reason`` is a failed check (marker corners, homography,
+    outlier view), not a board that was not found (:data:`NOT_FOUND`)."""
+    return not any(k in reason for k in NOT_FOUND)
 
 
 def _square_size_note(folder, spec: BoardSpec, size: tuple[int, int], images: list, found: dict
@@ -267,25 +388,105 @@ def _median_depth(sol: RigSolution, c: int, obj: np.ndarray) -> float:
     return float(np.median(zs))
 
 
+def select_cameras(session: dict, config: Config, where: str) -> tuple[list[str], list[tuple[str, str]]]:
+    """The cameras to calibrate (session.json's order) after the config's ``cameras`` and
+    ``exclude_cameras``, and those left out ``[(cam, reason)]``; ConfigError for a name
+    session.json does not list."""
+    cams = session["cameras"]
+    for name in ("cameras", "exclude_cameras"):
+        for c in getattr(config, name) or ():
+            if c not in cams:
+                raise ConfigError(f"calibrate config {name}: camera {c!r} is not in {where}'s cameras "
+                                  f"({', '.join(cams)})")
+    keep = [c for c in cams if (config.cameras is None or c in config.cameras)
+            and c not in (config.exclude_cameras or ())]
+    out = [(c, "left out by the config (cameras / exclude_cameras)") for c in cams if c not in keep]
+    if not keep:
+        raise ConfigError(f"calibrate config: cameras / exclude_cameras leave none of {where}'s cameras")
+    return keep, out
+
+
+def absurd_cameras(sol: RigSolution) -> dict[int, str]:
+    """Cameras of a solved rig whose solution is not a calibration: a reprojection RMS over
+    thresholds.CALIB_FAILED_RMS_PX, a focal length more than CALIB_FAILED_FOCAL_RATIO x (or
+    under 1/that of) the median of the other cameras' (three or more cameras), or
+    non-finite values.  ``{camera index: reason}``."""
+    out = {}
+    cams = sorted(sol.ba.K)
+    f = {c: float(np.sqrt(abs(sol.ba.K[c][0, 0] * sol.ba.K[c][1, 1]))) for c in cams}
+    for c in cams:
+        rms = sol.ba.rms_px[c]
+        if not (np.isfinite(sol.ba.K[c]).all() and np.isfinite(sol.ba.dist[c]).all() and np.isfinite(rms)):
+            out[c] = "non-finite intrinsics or residuals"
+            continue
+        if rms > TH.CALIB_FAILED_RMS_PX:
+            out[c] = (f"reprojection RMS {rms:.2f} px > {TH.CALIB_FAILED_RMS_PX:g} px "
+                      "(thresholds.CALIB_FAILED_RMS_PX): the lens model does not fit its views")
+            continue
+        others = [f[o] for o in cams if o != c]
+        if len(others) >= 2:
+            ratio = f[c] / float(np.median(others))
+            if not 1 / TH.CALIB_FAILED_FOCAL_RATIO <= ratio <= TH.CALIB_FAILED_FOCAL_RATIO:
+                out[c] = (f"focal length {f[c]:.0f} px is {ratio:.3g} x the other cameras' median "
+                          f"{np.median(others):.0f} px (thresholds.CALIB_FAILED_FOCAL_RATIO)")
+    return out
+
+
 def calibrate_session(folder, config: Config):
     """All the maths of the stage on a RawFolder; returns (rig dict, details dict, solution, extras)."""
     session = read_session(folder)
-    cams = session["cameras"]
+    where = f"{folder.location}/session.json"
+    declared = list(session["cameras"])
+    chosen, left_out = select_cameras(session, config, where)
     spec: BoardSpec = session["board_spec"]
     W, H = session["resolution"]
-    dets, rejected, counts = detect_session(folder, session, config)
+    session["cameras"] = chosen
+    failed: dict | None = {} if config.min_cameras else None
+    dets, rejected, counts = detect_session(folder, session, config, failed)
     obj = spec.object_points()
-    sizes = {c: (W, H) for c in dets}
-    try:
-        sol = solve_rig(dets, obj, sizes, model=config.distortion_model, huber_px=config.huber_px,
-                        outlier_factor=config.view_outlier_factor, outlier_px=config.outlier_px,
-                        min_views=config.min_views)
-    except DisconnectedCameras as exc:
-        raise InputError(f"cameras {', '.join(cams[c] for c in exc.cams)} share no board pose with the rest of the "
-                         f"rig (connected to {cams[0]}); capture poses that they and a connected camera both "
-                         "see") from None
-    except CameraFailed as exc:
-        raise InputError(f"camera {cams[exc.cam]}: intrinsics failed: {exc.why}") from None
+    need = config.min_cameras or len(chosen)
+    active = [c for c in range(len(chosen)) if dets[c]]
+
+    def drop(cam_ix: list[int], why: list[str]) -> None:
+        if failed is None:  # every chosen camera must calibrate
+            raise InputError(why[0])
+        for c, w in zip(cam_ix, why):
+            failed[chosen[c]] = w
+            active.remove(c)
+
+    while True:
+        if len(active) < need:
+            raise InputError(f"{len(active)} of {len(chosen)} cameras calibrate, min_cameras is {need}: "
+                             + "; ".join(failed[c] for c in chosen if c in (failed or {})))
+        sub = {k: dets[c] for k, c in enumerate(active)}
+        sizes = {k: (W, H) for k in sub}
+        names = [chosen[c] for c in active]
+        try:
+            sol = solve_rig(sub, obj, sizes, model=config.distortion_model, huber_px=config.huber_px,
+                            outlier_factor=config.view_outlier_factor, outlier_px=config.outlier_px,
+                            min_views=config.min_views)
+        except DisconnectedCameras as exc:
+            drop([active[k] for k in exc.cams],
+                 [f"cameras {', '.join(names[k] for k in exc.cams)} share no board "
+                  f"pose with the rest of the rig (connected to {names[0]}); capture poses that they and a "
+                  "connected camera both see"] * len(exc.cams))
+            continue
+        except CameraFailed as exc:
+            drop([active[exc.cam]], [f"camera {names[exc.cam]}: intrinsics failed: {exc.why}"])
+            continue
+        bad = absurd_cameras(sol)
+        if bad:
+            drop([active[k] for k in bad], [f"camera {names[k]}: calibration failed: {w}" for k, w in bad.items()])
+            continue
+        break
+    cams = names
+    dets = sub
+    left_out += [(c, failed[c]) for c in chosen if failed and c in failed]
+    rejected = [r for r in rejected if r[0] in cams]
+    counts = {c: counts[c] for c in cams}
+    session["cameras"] = cams
+    session["declared_cameras"] = declared
+    session["left_out"] = left_out
     for c, p, why in sol.rejected:
         rejected.append((cams[c], p, why))
     gx, gy = config.uncertainty_grid
@@ -437,6 +638,8 @@ def _members(r: Result, rig: dict, sol: RigSolution, ex: dict, config: Config) -
                "rejected": [{"camera": c, "pose": int(p), "reason": why} for c, p, why in ex["rejected"]],
                "corners_total": int(len(inl)), "corners_outliers": int((~inl).sum()),
                "spanning_tree": {cams[c]: (cams[int(p)] if p >= 0 else None) for c, p in enumerate(sol.parent)},
+               "left_out": [{"camera": c, "reason": why} for c, why in session.get("left_out", [])],
+               "mirrored_views": {c: n for c, n in session.get("mirrored_views", {}).items() if n and c in cams},
                "shared_poses": sol.W.tolist(), "ba_iterations": sol.ba.iterations,
                "sigma_px": float(np.sqrt(sol.ba.sigma2)),
                "intrinsics_std": {cams[c]: np.sqrt(np.maximum(np.diag(sol.ba.cov_intr[c]), 0)).tolist()
@@ -467,9 +670,14 @@ def _metrics(r: Result, rig: dict, sol: RigSolution, ex: dict, used: dict) -> tu
     n_imgs = sum(ex["counts"].values())
     r.metric("detections_used", sum(used.values()), label="board views used")
     r.metric("detections_rejected", len(ex["rejected"]), label="board views rejected (see table)")
-    frac = min(used[cam] / max(ex["counts"][cam], 1) for cam in cams)
+    frac = min(used[cam] / max(used[cam] + sum(1 for c, _, why in ex["rejected"] if c == cam and failed_check(why)),
+                               1) for cam in cams)
     r.metric("detection_fraction_min", frac, threshold=TH.CALIB_MIN_DETECTION_FRACTION, compare=">=",
-             label="lowest fraction of a camera's images used")
+             label="lowest fraction of a camera's found boards that passed the checks (a wrong spec or bad "
+                   "images; boards not found or mostly out of frame are not counted)")
+    left = ex["session"].get("left_out", [])
+    r.metric("cameras_left_out", len(left), label="cameras left out (see the left_out table)"
+             + (": " + ", ".join(c for c, _ in left) if left else ""))
     r.metric("images", n_imgs, label="board images read")
     r.timing("bundle_adjustment", sol.ba.seconds)  # event log only: wall time is not a result
     r.metric("corners", int(inl.sum()), label="corners in the final solve")
@@ -483,9 +691,9 @@ def _metrics(r: Result, rig: dict, sol: RigSolution, ex: dict, used: dict) -> tu
         if colour["between_max"] is not None:
             r.metric("delta_e_between_max", colour["between_max"], threshold=TH.CALIB_DE_BETWEEN_MAX,
                      label="worst camera pair mean CIEDE2000 after correction", headline=True)
-    if colour["missing"]:
-        r.metric("colour_missing", len(colour["missing"]), threshold=0,
-                 label="cameras without a chart image (identity colour matrix)")
+    if colour["missing"]:  # information, not a failure: the chart is optional
+        r.metric("colour_missing", len(colour["missing"]),
+                 label="cameras without a chart image (the chart is optional: identity colour matrix)")
     return rms, unc, cv
 
 
@@ -505,6 +713,9 @@ def _tables(r: Result, sol: RigSolution, ex: dict, used: dict, rms: list, unc: l
     r.table("cameras", rows, caption="per camera: detections, reprojection RMS, intrinsics and uncertainty")
     r.table("rejected", [{"camera": c, "pose": int(p), "reason": why} for c, p, why in ex["rejected"]],
             caption="board views rejected, with the reason")
+    r.table("left_out", [{"camera": c, "reason": why} for c, why in ex["session"].get("left_out", [])],
+            caption="cameras of session.json left out of the rig, with the reason (config, or failed under "
+                    "min_cameras)")
     if colour["after"]:
         r.table("colour", [{"camera": cam, "de_before_mean": round(float(np.mean(colour["de_before"][cam])), 3),
                             "de_after_mean": round(float(np.mean(colour["de_after"][cam])), 3),

@@ -10,6 +10,7 @@ centres at integer coordinates), or ``None`` plus the reason the image was rejec
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -31,6 +32,11 @@ class BoardSpec:
     marker_mm: float = 0.0
     dictionary: str = "DICT_5X5_250"
     legacy_pattern: bool = False
+    #: printed white-on-black (the markers' and squares' polarity inverted)
+    inverted: bool = False
+    #: a transparent or two-sided board, whose back shows the print mirrored (with the
+    #: corners at the same places): a camera behind it reads mirrored markers
+    two_sided: bool = False
 
     @staticmethod
     def from_json(d: dict, where: str = "session.json board") -> "BoardSpec":
@@ -63,15 +69,18 @@ class BoardSpec:
         dictionary = d.get("dictionary", "DICT_5X5_250")
         if not isinstance(dictionary, str):
             raise InputError(f"{where}.dictionary: expected an ArUco dictionary name, found {dictionary!r}")
-        legacy = d.get("legacy_pattern", False)
-        if not isinstance(legacy, bool):
-            raise InputError(f"{where}.legacy_pattern: expected true or false, found {legacy!r}")
+        flags = {}
+        for key in ("legacy_pattern", "inverted", "two_sided"):
+            flags[key] = d.get(key, False)
+            if not isinstance(flags[key], bool):
+                raise InputError(f"{where}.{key}: expected true or false, found {flags[key]!r}")
+        legacy = flags["legacy_pattern"]
         if btype == "charuco":
             if not 0 < marker < sq:
                 raise InputError(f"{where}.marker_mm: expected 0 < marker_mm < square_mm ({sq}), found {marker}")
             if not hasattr(cv2.aruco, dictionary):
                 raise InputError(f"{where}.dictionary: unknown ArUco dictionary {dictionary!r}")
-        return BoardSpec(btype, sx, sy, sq, marker, dictionary, legacy)
+        return BoardSpec(btype, sx, sy, sq, marker, dictionary, legacy, flags["inverted"], flags["two_sided"])
 
     @property
     def n_corners(self) -> int:
@@ -97,7 +106,8 @@ class BoardSpec:
     def to_json(self) -> dict:
         return {"type": self.type, "squares_x": self.squares_x, "squares_y": self.squares_y,
                 "square_mm": self.square_mm, "marker_mm": self.marker_mm,
-                "dictionary": self.dictionary, "legacy_pattern": self.legacy_pattern}
+                "dictionary": self.dictionary, "legacy_pattern": self.legacy_pattern,
+                "inverted": self.inverted, "two_sided": self.two_sided}
 
 
 @dataclass
@@ -108,6 +118,9 @@ class Detection:
     corners: np.ndarray | None
     reason: str | None = None
     n_markers: int = 0
+    #: found in the horizontally flipped image (a two-sided board seen from behind); the
+    #: corners are given in the image as it is, with the ids of the same physical corners
+    mirrored: bool = False
 
     @property
     def ok(self) -> bool:
@@ -167,25 +180,92 @@ def check_detection(spec: BoardSpec, ids: np.ndarray, corners: np.ndarray, *, mi
     if res > tol:
         return f"inconsistent homography (corner RMS {res:.2f} px > {tol:.2f} px)"
     if marker_obj is not None and marker_img is not None and len(marker_obj) >= 8:
-        # Marker corners predicted from the corners' homography: a wrong square_mm /
-        # marker_mm ratio moves them by a fraction of a square, distortion barely does.
-        H, _ = cv2.findHomography(obj.astype(np.float64), corners.astype(np.float64), 0)
-        p = np.c_[marker_obj, np.ones(len(marker_obj))] @ H.T
-        res_m = float(np.sqrt(np.mean(np.sum((p[:, :2] / p[:, 2:3] - marker_img) ** 2, axis=1))))
+        res_m = _marker_residual(obj, corners, marker_obj, marker_img)
         tol_m = marker_tol * spec.square_mm * px_per_mm
         if res_m > tol_m:
             return (f"marker corners disagree with the board spec (RMS {res_m:.2f} px > "
-                    f"{tol_m:.2f} px from the corners' homography: check square_mm/marker_mm)")
+                    f"{tol_m:.2f} px from the nearby corners' homographies: check square_mm/marker_mm)")
     return None
+
+
+#: Chessboard corners nearest (on the board) to a marker whose homography predicts the
+#: marker's corners in :func:`_marker_residual`: the 3 x 3 corners around a marker's
+#: square span two squares, over which a wide lens (k1 = -0.35) bends the image by
+#: < 0.01 of a square, where one homography over the whole board misses by 0.05.
+MARKER_NEIGHBOURS = 9
+
+
+def _marker_residual(obj: np.ndarray, corners: np.ndarray, marker_obj: np.ndarray, marker_img: np.ndarray
+                     ) -> float:
+    """RMS pixel distance between the detected marker corners ``marker_img (4m, 2)`` and
+    where the board spec puts them (``marker_obj (4m, 2)`` mm, the board frame), each
+    marker predicted by the homography of the :data:`MARKER_NEIGHBOURS` chessboard corners
+    (``obj (n, 2)`` mm, ``corners (n, 2)`` px) nearest to it on the board: local, so lens
+    distortion cancels (it is smooth over two squares) while a wrong square/marker ratio,
+    which moves every marker corner by a fraction of a square within its own square, does
+    not."""
+    k = min(MARKER_NEIGHBOURS, len(obj))
+    mo = marker_obj.reshape(-1, 4, 2)
+    mi = marker_img.reshape(-1, 4, 2)
+    centres = mo.mean(axis=1)                                               # (m, 2)
+    d = np.linalg.norm(centres[:, None, :] - obj[None, :, :], axis=2)       # (m, n)
+    near = np.argsort(d, axis=1, kind="stable")[:, :k]
+    err = []
+    for j in range(len(mo)):                                                # one small fit per marker
+        H, _ = cv2.findHomography(obj[near[j]].astype(np.float64), corners[near[j]].astype(np.float64), 0)
+        if H is None:
+            continue
+        p = np.c_[mo[j], np.ones(4)] @ H.T
+        err.append(np.sum((p[:, :2] / p[:, 2:3] - mi[j]) ** 2, axis=1))
+    return float(np.sqrt(np.mean(np.concatenate(err)))) if err else np.inf
 
 
 def detect(img: np.ndarray, spec: BoardSpec, *, min_corners: int = 8, subpix_half_window: int = 11,
            homography_tol: float = 0.12, marker_tol: float = 0.035) -> Detection:
-    """Find the board's corners in one decoded image (any depth / channel count)."""
+    """Find the board's corners in one decoded image (any depth / channel count).
+
+    ``spec.inverted``: the image is inverted first (a white-on-black print).
+    ``spec.two_sided``: where the board is not found as it is, it is looked for in the
+    horizontally flipped image (a camera behind a transparent or two-sided board sees the
+    print mirrored); corners found there are flipped back (``x = W - 1 - x'``, OpenCV's
+    pixel centres) and keep their ids: the mirrored print's corner ``i`` is the physical
+    corner ``i`` seen from the other side."""
     grey = to_grey8(img)
+    if spec.inverted:
+        grey = 255 - grey
+    d = _detect_grey(grey, spec, min_corners, subpix_half_window, homography_tol, marker_tol)
+    if d.ok or not spec.two_sided:
+        return d
+    W = grey.shape[1]
+    m = _detect_grey(np.ascontiguousarray(grey[:, ::-1]), spec, min_corners, subpix_half_window,
+                     homography_tol, marker_tol)
+    if not m.ok:
+        return d if d.n_markers >= m.n_markers else m
+    c = m.corners.copy()
+    c[:, 0] = W - 1 - c[:, 0]
+    return Detection(m.ids, c, None, m.n_markers, mirrored=True)
+
+
+def _detect_grey(grey, spec, min_corners, subpix_half_window, homography_tol, marker_tol) -> Detection:
     if spec.type == "chessboard":
         return _detect_chessboard(grey, spec, subpix_half_window, homography_tol)
     return _detect_charuco(grey, spec, min_corners, subpix_half_window, homography_tol, marker_tol)
+
+
+def polarity_hint(img: np.ndarray, spec: BoardSpec) -> str | None:
+    """Why ``img`` shows no board under ``spec`` when the print's polarity or side is the
+    only thing wrong: the board found in the inverted image ("inverted") or in the
+    mirrored one ("mirrored", seen from behind), or both; None when neither finds it."""
+    grey = to_grey8(img)
+    tries = [("inverted", dict(inverted=not spec.inverted, two_sided=spec.two_sided)),
+             ("mirrored", dict(inverted=spec.inverted, two_sided=True)),
+             ("inverted and mirrored", dict(inverted=not spec.inverted, two_sided=True))]
+    for name, kw in tries:
+        s2 = dataclasses.replace(spec, **kw)
+        d = detect(grey, s2, marker_tol=np.inf)
+        if d.ok and (name == "inverted" or d.mirrored):
+            return name
+    return None
 
 
 def min_square_px(spec: BoardSpec, image_size: tuple[int, int]) -> float:

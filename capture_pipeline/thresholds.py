@@ -35,8 +35,23 @@ CALIB_DE_REFERENCE_MAX = 1.5
 #: Mean CIEDE2000 between any two cameras' corrected patches (issue 4): cameras must
 #: agree with each other better than with the printed chart.
 CALIB_DE_BETWEEN_MAX = 1.0
-#: Minimum fraction of a camera's board images that must give a usable detection.
+#: Minimum fraction of a camera's board detections that pass the checks (marker corners,
+#: homography, view outliers, agreement with the other cameras): what it guards against
+#: is a spec or images systematically wrong for one camera (a wrong square size shows as
+#: most views failing the marker check; blur or a moving board as view outliers).  Images
+#: where the board is not found or too little of it is in frame (no markers, too few
+#: corners: a board half out of frame, as an operator covering the image's corners
+#: shoots) are not counted: they say nothing against the views that were found, and the
+#: simulator's own session loses 3/4 of some cameras' images that way at 1/8 scale.
 CALIB_MIN_DETECTION_FRACTION = 0.3
+#: A camera whose bundle-adjusted reprojection RMS exceeds this (px; 6 x CALIB_RMS_MAX_PX)
+#: is not calibrated but failed (a lens model that cannot fit, views of another board):
+#: the real four-webcam rig of issue 15 returned one camera at "RMS several px".
+CALIB_FAILED_RMS_PX = 3.0
+#: ...and so is one whose focal length is more than this x (or under 1/this of) the other
+#: cameras' median (three or more cameras): rigs mix lenses within ~3x (a 16 mm and a 50 mm
+#: on one sensor), the failed webcam of issue 15 came out at 40x its neighbours'.
+CALIB_FAILED_FOCAL_RATIO = 10.0
 #: Smallest board square (side, px in the image) at which ``calib.targets.detect`` finds a
 #: ChArUco board (markers 2/3 of a square, DICT_5X5_250, the stage's default config).
 #: Measured on the simulator's session (seed 1, 6 cameras, the 139 board views of the
