@@ -63,14 +63,18 @@ class BAResult:
 class _Layout:
     """Where each unknown lives in the parameter vector."""
 
-    def __init__(self, cams: list[int], poses: list[int], model: str, root: int):
+    def __init__(self, cams: list[int], poses: list[int], model: str, root: int, hold: dict | None = None):
         self.cams, self.poses, self.root = cams, poses, root
         self.free = np.array([True] * 4 + list(MODELS[model]))
         self.nf = int(self.free.sum())
         self.intr0, self.extr0, self.pose0 = {}, {}, {}
+        held = []
         k = 0
         for c in cams:
             self.intr0[c] = k
+            # hold[c]: (9,) bool, intrinsics of camera c held at their initial values
+            h = np.asarray((hold or {}).get(c, np.zeros(N_INTR, bool)), bool)[self.free]
+            held += list(k + np.flatnonzero(h))
             k += self.nf
         for c in cams:
             if c != root:
@@ -80,6 +84,7 @@ class _Layout:
             self.pose0[p] = k
             k += 6
         self.n = k
+        self.held = np.array(held, dtype=np.int64)   # parameter indices (all in the camera block)
 
 
 def _pack(L: _Layout, K, dist, rv, tv, prv, ptv) -> np.ndarray:
@@ -232,7 +237,14 @@ def _normal(L: "_Layout", obs: _Obs, res: np.ndarray, J: np.ndarray, w: np.ndarr
     np.add.at(B, (ix[obs.vcam][:, :, None], pc[:, None, :]), Hv[:, :nc, nc:])
     gA = np.zeros(m + 1)
     np.add.at(gA, ix, gc)
-    return A[:m, :m], B[:m], Dd, np.r_[gA[:m], gp.ravel()]
+    A, B, gA = A[:m, :m], B[:m], gA[:m]
+    if len(L.held):   # held unknowns: identity rows, no coupling, no gradient: their step is 0
+        A[L.held, :] = 0.0
+        A[:, L.held] = 0.0
+        A[L.held, L.held] = 1.0
+        B[L.held, :] = 0.0
+        gA[L.held] = 0.0
+    return A, B, Dd, np.r_[gA, gp.ravel()]
 
 
 def _huber_weights(r: np.ndarray, delta: float) -> tuple[np.ndarray, float]:
@@ -383,26 +395,29 @@ def _lm(L, x, obs, mask, huber_px, max_iter, tol):
 def bundle_adjust(views: list[tuple[int, int, np.ndarray, np.ndarray]], obj_pts: np.ndarray,
                   K0: dict, dist0: dict, extr0: dict, board0: dict, *, model: str = "k1k2p1p2k3",
                   root: int = 0, huber_px: float = 1.0, outlier_px: float = 5.0,
-                  outlier_sigmas: float = 5.0, max_iter: int = 100, tol: float = 1e-10) -> BAResult:
+                  outlier_sigmas: float = 5.0, max_iter: int = 100, tol: float = 1e-10,
+                  hold: dict | None = None) -> BAResult:
     """Refine everything at once from initial values (``extr0[c] = (R, t)`` world-to-camera,
     ``board0[p] = (R, t)`` world-from-board).  Corners whose residual exceeds
     ``max(outlier_px, outlier_sigmas x robust sigma)`` after a first solve are dropped
-    and the problem solved again."""
+    and the problem solved again.  ``hold[c]`` ``(9,)`` bool (fx, fy, cx, cy, k1, k2, p1,
+    p2, k3): camera ``c``'s intrinsics held at their initial values (a camera whose lens
+    model has fewer terms than ``model``, or known intrinsics); their covariance is 0."""
     from threadpoolctl import threadpool_limits
 
     # One BLAS thread: the products are small (q x q per view, (m, m) Schur complement),
     # and a busy second core makes threaded BLAS spin (an eigh 80x slower measured).
     with threadpool_limits(limits=1, user_api="blas"):
         return _bundle_adjust(views, obj_pts, K0, dist0, extr0, board0, model, root, huber_px,
-                              outlier_px, outlier_sigmas, max_iter, tol)
+                              outlier_px, outlier_sigmas, max_iter, tol, hold)
 
 
 def _bundle_adjust(views, obj_pts, K0, dist0, extr0, board0, model, root, huber_px, outlier_px,
-                   outlier_sigmas, max_iter, tol) -> BAResult:
+                   outlier_sigmas, max_iter, tol, hold=None) -> BAResult:
     t0 = time.perf_counter()
     cams = sorted({v[0] for v in views})
     poses = sorted({v[1] for v in views})
-    L = _Layout(cams, poses, model, root)
+    L = _Layout(cams, poses, model, root, hold)
     rv = {c: rodrigues(extr0[c][0]) for c in cams}
     tv = {c: np.asarray(extr0[c][1], np.float64) for c in cams}
     prv = {p: rodrigues(board0[p][0]) for p in poses}
@@ -433,9 +448,13 @@ def _bundle_adjust(views, obj_pts, K0, dist0, extr0, board0, model, root, huber_
         mask = inlier.astype(np.float64)
         x, r, w, N, it2 = _lm(L, x, obs, mask, huber_px, max_iter, tol)
     # Covariance at the optimum: sigma^2 (J^T W J)^-1 (Gauss-Newton approximation).
-    dof = max(2 * int(mask.sum()) - L.n, 1)
+    dof = max(2 * int(mask.sum()) - L.n + len(L.held), 1)
     sigma2 = float(np.sum(w[:, None] * r * r) / dof)
     cov = N.inverse(sigma2)
+    if len(L.held):   # held unknowns are known: no variance, no covariance
+        cov.cams[L.held, :] = 0.0
+        cov.cams[:, L.held] = 0.0
+        cov.BD[L.held, :] = 0.0
 
     obs_cam = np.concatenate([np.full(len(v[2]), v[0]) for v in views])
     obs_pose = np.concatenate([np.full(len(v[2]), v[1]) for v in views])

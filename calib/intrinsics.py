@@ -22,8 +22,11 @@ MODELS: dict[str, tuple[bool, bool, bool, bool, bool]] = {
     "k1k2p1p2": (True, True, True, True, False),
     "k1k2k3": (True, True, False, False, True),
     "k1k2": (True, True, False, False, False),
+    "k1": (True, False, False, False, False),
     "none": (False, False, False, False, False),
 }
+#: What ``distortion_model = "auto"`` tries, richest first (:func:`choose_model`).
+LADDER = ("k1k2p1p2k3", "k1k2p1p2", "k1k2", "k1")
 
 
 def model_flags(model: str) -> int:
@@ -51,6 +54,9 @@ class IntrinsicsFit:
     tvecs: dict[int, np.ndarray]         # view index -> translation, mm
     view_rms: dict[int, float]                                 # RMS corner error of each view used, px
     rejected: dict[int, str] = field(default_factory=dict)  # view index -> reason
+    model: str = ""                                          # the distortion model fitted
+    why: str = ""                                            # why this model (auto), for the report
+    cv_px: float | None = None                               # its two-halves difference, RMS over the image
 
 
 def _calibrate(objs, imgs, size, model, K0=None):
@@ -114,8 +120,80 @@ def calibrate_intrinsics(objects: list[np.ndarray], images: list[np.ndarray], im
         idx = [i for i in idx if i not in rejected]
     if idx != fit_idx:  # the last round rejected views: the poses returned are of a fit without them
         rms, K, dist, rv, tv, errs = fit(idx)
-    return IntrinsicsFit(K=K, dist=dist, rms_px=rms, used=idx,
+    return IntrinsicsFit(K=K, dist=dist, rms_px=rms, used=idx, model=model,
                          rvecs={i: np.asarray(r, np.float64).ravel() for i, r in zip(idx, rv)},
                          tvecs={i: np.asarray(t, np.float64).ravel() for i, t in zip(idx, tv)},
                          view_rms={i: float(np.sqrt(np.mean(errs[i][keep[i]] ** 2))) for i in idx},
                          rejected=rejected)
+
+
+def known_intrinsics_fit(objects: list[np.ndarray], images: list[np.ndarray], K: np.ndarray, dist: np.ndarray
+                         ) -> IntrinsicsFit:
+    """Per-view board poses of a camera whose intrinsics are known (``cv2.solvePnP``,
+    iterative, on every view), in :class:`IntrinsicsFit` form (``K``, ``dist`` as given)."""
+    K = np.asarray(K, np.float64)
+    dist = np.asarray(dist, np.float64).ravel()[:5]
+    rv, tv, vr, sq = {}, {}, {}, []
+    for i, (o, im) in enumerate(zip(objects, images)):
+        ok, r, t = cv2.solvePnP(o.astype(np.float64), im.astype(np.float64), K, dist, flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok:
+            continue
+        e = cv2.projectPoints(o.astype(np.float64), r, t, K, dist)[0].reshape(-1, 2) - im
+        rv[i], tv[i] = r.ravel(), t.ravel()
+        vr[i] = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+        sq.append(np.sum(e * e, axis=1))
+    rms = float(np.sqrt(np.mean(np.concatenate(sq)))) if sq else float("inf")
+    return IntrinsicsFit(K=K, dist=dist, rms_px=rms, used=sorted(rv), rvecs=rv, tvecs=tv, view_rms=vr,
+                         model="known", why="known intrinsics (held fixed)")
+
+
+def halves_difference(objects, images, fit: IntrinsicsFit, image_size, model: str, grid=(16, 12)) -> float | None:
+    """Cross-validation of one camera's lens model (mrcal's, per camera): Zhang's method on
+    the even and on the odd ones of the views ``fit`` used, and the RMS over a ``grid`` of
+    the whole image of the projection difference between the two (after the implied
+    rotation, :func:`calib.uncertainty.projection_difference_implied`) at the board's
+    median distance, px; None with fewer than 3 views a half.  A model the views do not
+    support (a board covering a patch of the image) extrapolates differently from each
+    half: the difference is large away from where the board was."""
+    from calib.uncertainty import projection_difference_implied
+
+    idx = list(fit.used)
+    halves = [idx[0::2], idx[1::2]]
+    if min(len(h) for h in halves) < 3:
+        return None
+    out = []
+    for h in halves:
+        _, K, d, _, _ = _calibrate([objects[i] for i in h], [images[i] for i in h], image_size, model, K0=fit.K)
+        out.append((K, d))
+    depth = float(np.median([fit.tvecs[i][2] for i in idx]))
+    diff = projection_difference_implied(out[0], out[1], image_size, depth, *grid)
+    return float(np.sqrt(np.mean(diff ** 2))) if np.isfinite(diff).all() else float("inf")
+
+
+def choose_model(objects: list[np.ndarray], images: list[np.ndarray], image_size: tuple[int, int], *,
+                 cv_max_px: float, rms_slack: float = 1.15, ladder: tuple[str, ...] = LADDER,
+                 **kw) -> IntrinsicsFit:
+    """The richest distortion model of ``ladder`` that the views support: one whose
+    reprojection RMS is within ``rms_slack`` x (+ 0.02 px) of the richest model's (it fits
+    the data) and whose two-halves difference (:func:`halves_difference`, RMS over the
+    whole image) is at most ``cv_max_px`` (the views pin it down over the image, not only
+    where the board was).  Fewer terms where the board covers a patch of the image: a
+    5-term model fitted there explodes outside it.  Raises ValueError naming every model's
+    figures when none passes.  ``kw``: :func:`calibrate_intrinsics`'s options."""
+    notes = []
+    best = None
+    for m in ladder:
+        fit = calibrate_intrinsics(objects, images, image_size, model=m, **kw)
+        best = fit.rms_px if best is None else best
+        if fit.rms_px > rms_slack * best + 0.02:
+            notes.append(f"{m}: RMS {fit.rms_px:.2f} px against {best:.2f} px (does not fit)")
+            continue
+        cv = halves_difference(objects, images, fit, image_size, m)
+        if cv is None or cv <= cv_max_px:
+            fit.model, fit.cv_px = m, cv
+            fit.why = "; ".join(notes + [f"{m}: " + ("fewer than 6 views, not cross-validated" if cv is None else
+                                                     f"halves agree to {cv:.2f} px RMS over the image")])
+            return fit
+        notes.append(f"{m}: halves differ by {cv:.3g} px RMS over the image")
+    raise ValueError("no distortion model is supported by its views (" + "; ".join(notes)
+                     + f"; need <= {cv_max_px:g} px): cover more of the image with the board")

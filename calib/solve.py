@@ -16,7 +16,7 @@ import numpy as np
 
 from calib import graph
 from calib.bundle import BAResult, bundle_adjust
-from calib.intrinsics import IntrinsicsFit, calibrate_intrinsics
+from calib.intrinsics import MODELS, IntrinsicsFit, calibrate_intrinsics, choose_model, known_intrinsics_fit
 from capture_pipeline.geometry.rotation import rotmat
 
 
@@ -40,25 +40,40 @@ class RigSolution:
     parent: np.ndarray
     init_extr: dict[int, tuple[np.ndarray, np.ndarray]]
     rejected: list[tuple[int, int, str]] = field(default_factory=list)  # (cam, pose, reason)
+    models: dict[int, str] = field(default_factory=dict)   # camera -> distortion model ("known": held)
 
 
 def solve_rig(dets: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]], obj_pts: np.ndarray,
               sizes: dict[int, tuple[int, int]], *, model: str = "k1k2p1p2k3", huber_px: float = 1.0,
               outlier_factor: float = 3.0, outlier_px: float = 5.0, min_views: int = 3,
-              init: "RigSolution | None" = None, max_iter: int = 100) -> RigSolution:
+              init: "RigSolution | None" = None, max_iter: int = 100, known: dict | None = None,
+              cv_max_px: float = 1.0) -> RigSolution:
     """Calibrate the rig.  ``init`` (a previous solution of the same rig) replaces the
-    per-camera/spanning-tree initialisation, e.g. for cross-validation halves."""
+    per-camera/spanning-tree initialisation, e.g. for cross-validation halves.
+    ``model = "auto"``: each camera's model by :func:`calib.intrinsics.choose_model`
+    (``cv_max_px``; with ``init``, the models it chose).  ``known[c] = (K (3, 3), dist (5,))``:
+    camera ``c``'s intrinsics, held fixed (only its pose and the board poses are solved)."""
     cams = sorted(dets)
     n = max(cams) + 1
     rejected: list[tuple[int, int, str]] = []
     fits: dict[int, IntrinsicsFit] = {}
     poses_cam: dict[int, dict] = {}
 
+    known = known or {}
+
     def one(c):
         keys = sorted(dets[c])
+        objs, imgs = [obj_pts[dets[c][p][0]] for p in keys], [dets[c][p][1] for p in keys]
         try:
-            return calibrate_intrinsics([obj_pts[dets[c][p][0]] for p in keys],
-                                        [dets[c][p][1] for p in keys], sizes[c], model=model,
+            if c in known:
+                return known_intrinsics_fit(objs, imgs, *known[c])
+            if model == "auto" and init is not None:
+                return calibrate_intrinsics(objs, imgs, sizes[c], model=init.models[c],
+                                            outlier_factor=outlier_factor, min_views=min_views)
+            if model == "auto":
+                return choose_model(objs, imgs, sizes[c], cv_max_px=cv_max_px, outlier_factor=outlier_factor,
+                                    min_views=min_views)
+            return calibrate_intrinsics(objs, imgs, sizes[c], model=model,
                                         outlier_factor=outlier_factor, min_views=min_views)
         except ValueError as exc:
             return CameraFailed(c, str(exc))
@@ -92,7 +107,14 @@ def solve_rig(dets: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]], obj_pts
         board.update({p: v for p, v in graph.board_world_poses(extr, poses_cam).items() if p in missing_p})
         K0, d0 = dict(init.ba.K), dict(init.ba.dist)
     views = [(c, p, dets[c][p][0], dets[c][p][1]) for c in cams for p in sorted(poses_cam[c])]
-    ba = bundle_adjust(views, obj_pts, K0, d0, extr, board, model=model, root=0,
-                       huber_px=huber_px, outlier_px=outlier_px, max_iter=max_iter)
+    models = {c: fits[c].model or model for c in cams}
+    hold, ba_model = None, model
+    if model == "auto" or known:
+        ba_model = "k1k2p1p2k3"
+        hold = {c: (np.ones(9, bool) if c in known else ~np.r_[[True] * 4, MODELS[models[c]]]) for c in cams}
+        for c in known:
+            K0[c], d0[c] = np.asarray(known[c][0], np.float64), np.asarray(known[c][1], np.float64).ravel()[:5]
+    ba = bundle_adjust(views, obj_pts, K0, d0, extr, board, model=ba_model, root=0,
+                       huber_px=huber_px, outlier_px=outlier_px, max_iter=max_iter, hold=hold)
     rejected.extend(ba.rejected_views)
-    return RigSolution(ba, fits, W, parent, extr, rejected)
+    return RigSolution(ba, fits, W, parent, extr, rejected, models)

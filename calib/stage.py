@@ -24,7 +24,7 @@ import numpy as np
 
 from calib import colour as col
 from calib import report as rep
-from calib.intrinsics import MODELS
+from calib.intrinsics import LADDER, MODELS
 from calib.solve import CameraFailed, DisconnectedCameras, RigSolution, solve_rig
 from calib.targets import (
     SQUARE_PX_UPSCALE,
@@ -54,7 +54,13 @@ IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr")
 
 @dataclass(frozen=True)
 class Config:
-    distortion_model: str = field_doc("k1k2p1p2k3", "free distortion terms: " + ", ".join(MODELS))
+    distortion_model: str = field_doc("auto", "free distortion terms: auto (per camera the richest of "
+                                              + ", ".join(LADDER) + " its views support: two-halves "
+                                              "cross-validation over the whole image), or one of "
+                                              + ", ".join(MODELS) + " for every camera")
+    model_cv_max_px: float = field_doc(2.0, "auto: a model is supported when calibrations on two halves of a "
+                                            "camera's views differ by at most this RMS over the whole image (px; "
+                                            "each half has half the data, so 2 px means ~1 px for the whole)")
     min_corners: int = field_doc(8, "ChArUco detections with fewer corners are rejected (>= 4: a homography "
                                     "needs 4 points)")
     subpix_half_window: int = field_doc(11, "cornerSubPix half window (px), capped at 0.4 x corner spacing")
@@ -93,8 +99,9 @@ class Config:
             if (v <= lo if lo_open else v < lo) or v > hi:
                 bad(name, f"{kind} in {'(' if lo_open else '['}{lo:g}, {hi:g}]")
 
-        if self.distortion_model not in MODELS:
-            bad("distortion_model", "one of " + ", ".join(MODELS))
+        if self.distortion_model not in ("auto", *MODELS):
+            bad("distortion_model", "auto or one of " + ", ".join(MODELS))
+        number("model_cv_max_px", 0, 1000, lo_open=True)
         number("min_corners", 4, 100000, integer=True)
         number("subpix_half_window", 1, 64, integer=True)
         number("homography_tol", 0, 1, lo_open=True)
@@ -271,6 +278,17 @@ def detect_session(folder, session: dict, config: Config, failed: dict | None = 
         else:
             rejected.append((cam, pose, d.reason))
     session["mirrored_views"] = mirrored
+    # A wrong square/marker ratio fails most views' marker check, but the corners' own
+    # noise lets a few through (a 44 mm spec on a 40 mm board, wide lens: 5 of 34):
+    # when most of a camera's found boards fail it, the spec is wrong, not those views.
+    for ci, cam in enumerate(cams):
+        bad = [p for c, p, why in rejected if c == cam and why.startswith("marker corners disagree")]
+        if dets[ci] and len(bad) > len(dets[ci]):
+            why = (f"marker corners disagree with the board spec in most views ({len(bad)} of "
+                   f"{len(bad) + len(dets[ci])}): check square_mm/marker_mm; the {len(dets[ci])} that passed are "
+                   "dropped with them")
+            rejected += [(cam, p, why) for p in sorted(dets[ci])]
+            dets[ci] = {}
     seen = [cams[c] for c in dets if counts[cams[c]]]
     empty = [cams[c] for c in dets if counts[cams[c]] and not dets[c]]
     board = (f"(type {spec.type}, {spec.squares_x}x{spec.squares_y} squares, {spec.dictionary}, "
@@ -406,6 +424,60 @@ def select_cameras(session: dict, config: Config, where: str) -> tuple[list[str]
     return keep, out
 
 
+#: Where a previous rig's files may sit in the folder session.json ``intrinsics`` names
+#: (what ``calibrate --out`` writes, import_rig's layouts).
+_RIG_FILES = (("rig.json", None), ("colmap/cameras.txt", "colmap/images.txt"), ("cameras.txt", "images.txt"),
+              ("sparse/0/cameras.txt", "sparse/0/images.txt"), ("metashape/cameras.xml", None),
+              ("cameras.xml", None))
+
+
+def known_intrinsics(folder, session: dict, cams: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{cam: (K, dist)}`` from the previous rig session.json's ``intrinsics`` names (a
+    folder inside the session: rig.json, a COLMAP text model, or a Metashape cameras.xml,
+    read by capture_pipeline.exchange.rig), for the cameras of ``cams`` it holds; {}
+    without one.  Lenses are calibrated once, extrinsics per session: these intrinsics are
+    held fixed and only the poses are solved."""
+    sub = session.get("intrinsics")
+    where = f"{folder.location}/session.json"
+    if sub is None:
+        return {}
+    if not isinstance(sub, str) or sub.startswith("/") or ".." in sub.split("/"):
+        raise InputError(f"{where} intrinsics: expected a folder inside the session holding a previous rig "
+                         f"(rig.json, a COLMAP model or cameras.xml), found {sub!r}")
+    sub = sub.strip("/")
+    files = set(folder.files())
+    rig = None
+    for a, b in _RIG_FILES:
+        pa, pb = f"{sub}/{a}", f"{sub}/{b}" if b else None
+        if pa not in files or (pb and pb not in files):
+            continue
+        loc = f"{folder.location}/{pa}"
+        if a.endswith("rig.json"):
+            rig = rigio.read_rig_json(folder.read_bytes(pa), loc)
+        elif pb:
+            rig = rigio.read_colmap_text(folder.read_bytes(pa), folder.read_bytes(pb), loc)
+            rig["cameras"] = {k.split("/", 1)[0].rsplit(".", 1)[0]: v for k, v in rig["cameras"].items()}
+        else:
+            rig = rigio.read_metashape_xml(folder.read_bytes(pa), loc)
+        break
+    if rig is None:
+        raise InputError(f"{where} intrinsics: no rig under {sub}/ (expected rig.json, a COLMAP text model "
+                         "(cameras.txt + images.txt, at the top, under colmap/ or sparse/0/) or cameras.xml)")
+    out = {}
+    for cam in cams:
+        c = rig["cameras"].get(cam)
+        if c is None:
+            continue
+        if list(c["image_size"]) != list(session["resolution"]):
+            raise InputError(f"{where} intrinsics: camera {cam}'s known intrinsics are for {c['image_size']}, "
+                             f"the session's images are {session['resolution']}")
+        out[cam] = (np.asarray(c["K"], np.float64), np.asarray(c["dist"], np.float64).ravel()[:5])
+    if not out:
+        raise InputError(f"{where} intrinsics: the rig under {sub}/ has none of the cameras {', '.join(cams)} "
+                         f"(it has {', '.join(rig['cameras'])})")
+    return out
+
+
 def absurd_cameras(sol: RigSolution) -> dict[int, str]:
     """Cameras of a solved rig whose solution is not a calibration: a reprojection RMS over
     thresholds.CALIB_FAILED_RMS_PX, a focal length more than CALIB_FAILED_FOCAL_RATIO x (or
@@ -442,6 +514,7 @@ def calibrate_session(folder, config: Config):
     W, H = session["resolution"]
     session["cameras"] = chosen
     failed: dict | None = {} if config.min_cameras else None
+    known = known_intrinsics(folder, session, chosen)
     dets, rejected, counts = detect_session(folder, session, config, failed)
     obj = spec.object_points()
     need = config.min_cameras or len(chosen)
@@ -461,10 +534,11 @@ def calibrate_session(folder, config: Config):
         sub = {k: dets[c] for k, c in enumerate(active)}
         sizes = {k: (W, H) for k in sub}
         names = [chosen[c] for c in active]
+        kn = {k: known[n] for k, n in enumerate(names) if n in known}
         try:
             sol = solve_rig(sub, obj, sizes, model=config.distortion_model, huber_px=config.huber_px,
                             outlier_factor=config.view_outlier_factor, outlier_px=config.outlier_px,
-                            min_views=config.min_views)
+                            min_views=config.min_views, known=kn, cv_max_px=config.model_cv_max_px)
         except DisconnectedCameras as exc:
             drop([active[k] for k in exc.cams],
                  [f"cameras {', '.join(names[k] for k in exc.cams)} share no board "
@@ -487,6 +561,7 @@ def calibrate_session(folder, config: Config):
     session["cameras"] = cams
     session["declared_cameras"] = declared
     session["left_out"] = left_out
+    session["known"] = kn
     for c, p, why in sol.rejected:
         rejected.append((cams[c], p, why))
     gx, gy = config.uncertainty_grid
@@ -494,7 +569,7 @@ def calibrate_session(folder, config: Config):
     unc_maps = {c: projection_uncertainty_frames(sol.ba, c, sizes[c], depth[c], gx, gy) for c in dets}
     cross = None
     if config.cross_validate:
-        cross = _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy)
+        cross = _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy, kn)
     colour = _colour(folder, session, config, cams)
     rig = {"units": "mm", "cameras": {}}
     wt = world_transform(sol, session, f"{folder.location}/session.json")
@@ -532,7 +607,7 @@ def split_poses(dets: dict) -> dict[int, int]:
     return out
 
 
-def _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy):
+def _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy, known=None):
     """Calibrate on two halves of the board poses (split_poses); per camera the projection
     difference map (px) between the two after the implied rotation (mrcal's
     cross-validation), or None when a half leaves a camera under-constrained."""
@@ -548,7 +623,7 @@ def _cross_validate(dets, obj, sizes, sol, config, depth, gx, gy):
         try:
             halves.append(solve_rig(sub, obj, sizes, model=config.distortion_model, huber_px=config.huber_px,
                                     outlier_factor=config.view_outlier_factor, outlier_px=config.outlier_px,
-                                    min_views=need, init=sol))
+                                    min_views=need, init=sol, known=known))
         except (DisconnectedCameras, CameraFailed):
             return None
     a, b = halves
@@ -627,7 +702,8 @@ def _members(r: Result, rig: dict, sol: RigSolution, ex: dict, config: Config) -
     spec: BoardSpec = session["board_spec"]
     W, H = session["resolution"]
     r.attrs = {"cameras": cams, "resolution": [W, H], "units": "mm", "board": spec.to_json(),
-               "n_poses": len(sol.ba.board), "distortion_model": config.distortion_model}
+               "n_poses": len(sol.ba.board), "distortion_model": config.distortion_model,
+               "models": {cam: sol.models.get(c, config.distortion_model) for c, cam in enumerate(cams)}}
     r.json("rig.json", rig)
     for name, (data, media) in rigio.rig_exports(rig).items():
         r.file(name, data, media)
@@ -639,6 +715,8 @@ def _members(r: Result, rig: dict, sol: RigSolution, ex: dict, config: Config) -
                "corners_total": int(len(inl)), "corners_outliers": int((~inl).sum()),
                "spanning_tree": {cams[c]: (cams[int(p)] if p >= 0 else None) for c, p in enumerate(sol.parent)},
                "left_out": [{"camera": c, "reason": why} for c, why in session.get("left_out", [])],
+               "models": {cam: {"model": sol.models.get(c, config.distortion_model), "why": sol.fits[c].why,
+                                "halves_px": sol.fits[c].cv_px} for c, cam in enumerate(cams)},
                "mirrored_views": {c: n for c, n in session.get("mirrored_views", {}).items() if n and c in cams},
                "shared_poses": sol.W.tolist(), "ba_iterations": sol.ba.iterations,
                "sigma_px": float(np.sqrt(sol.ba.sigma2)),
@@ -709,6 +787,7 @@ def _tables(r: Result, sol: RigSolution, ex: dict, used: dict, rms: list, unc: l
                      "fx": round(K[0, 0], 3), "fy": round(K[1, 1], 3), "cx": round(K[0, 2], 3), "cy": round(K[1, 2], 3),
                      "sd_fx": round(std[0], 4), "k1": round(d[0], 5), "k2": round(d[1], 5),
                      "uncertainty_px": round(unc[c], 4), "crossval_px": None if cv[c] is None else round(cv[c], 4),
+                     "model": sol.models.get(c, ""), "model_why": sol.fits[c].why,
                      "tree_parent": None if sol.parent[c] < 0 else cams[int(sol.parent[c])]})
     r.table("cameras", rows, caption="per camera: detections, reprojection RMS, intrinsics and uncertainty")
     r.table("rejected", [{"camera": c, "pose": int(p), "reason": why} for c, p, why in ex["rejected"]],
