@@ -66,7 +66,8 @@ def _rays(cam: Cam, ss: int = 2, step: int = 4) -> tuple[np.ndarray, np.ndarray]
     """Camera-frame ray directions ``(H*ss, W*ss, 3)`` (z = 1) of the sub-pixel samples and
     where the lens inversion holds to 1e-6 (normalised) ``(H*ss, W*ss)`` bool: the lens
     inverted (``cv2.undistortPoints``) on every ``step``-th sample, bicubically interpolated
-    between (``scipy.interpolate.RectBivariateSpline``: the map is smooth), then checked by re-distorting every sample."""
+    between (``scipy.interpolate.RectBivariateSpline``: the map is smooth), then checked by
+    re-distorting every sample."""
     W, H = cam.size
     o = (np.arange(ss) + 0.5) / ss - 0.5
     u = (np.arange(W)[:, None] + o[None, :]).ravel()
@@ -101,8 +102,10 @@ def render(cam: Cam, Rb: np.ndarray, tb: np.ndarray, tex: np.ndarray, rng: np.ra
                            np.c_[np.full(33, x0), y0 + (y1 - y0) * e], np.c_[np.full(33, x1), y0 + (y1 - y0) * e]])
     uv, z = project(np.c_[edge, np.zeros(len(edge))] @ Rb.T + tb, cam.K, cam.dist, cam.R, cam.t)
     if (z > 0).all() and np.isfinite(uv).all():
-        c0, c1 = (int(np.clip(np.floor(uv[:, 0].min()) - 3, 0, W)) * ss, int(np.clip(np.ceil(uv[:, 0].max()) + 4, 0, W)) * ss)
-        r0, r1 = (int(np.clip(np.floor(uv[:, 1].min()) - 3, 0, H)) * ss, int(np.clip(np.ceil(uv[:, 1].max()) + 4, 0, H)) * ss)
+        lo = np.floor(uv.min(axis=0)) - 3
+        hi = np.ceil(uv.max(axis=0)) + 4
+        c0, c1 = (int(np.clip(v, 0, W)) * ss for v in (lo[0], hi[0]))
+        r0, r1 = (int(np.clip(v, 0, H)) * ss for v in (lo[1], hi[1]))
     else:
         r0, r1, c0, c1 = 0, H * ss, 0, W * ss
     if r1 > r0 and c1 > c0:

@@ -17,12 +17,10 @@ import numpy as np
 import pytest
 
 from calib.evaluate import rig_errors, summary
-from calib.stage import Config, absurd_cameras, calibrate_session, failed_check, run
+from calib.stage import Config, absurd_cameras, calibrate_session, run
 from calib.targets import BoardSpec, detect
-from capture_pipeline.engine.stage import config_from_dict
 from capture_pipeline.engine.testing import DirFolder
 from capture_pipeline.errors import ConfigError, InputError
-from capture_pipeline.geometry.camera import unproject
 from tests.calib import boardsim as bs
 
 #: The issue's kind of board: few squares, DICT_4X4_1000 (a 7 x 5 of 40 mm here: 24 corners).
@@ -188,3 +186,114 @@ def test_absurd_solution_is_a_failed_camera():
     bad = absurd_cameras(sol)
     assert set(bad) == {2, 3}
     assert "40 x the other cameras' median 800 px" in bad[2] and "RMS 4.50 px > 3 px" in bad[3]
+
+
+# ---------------------------------------------------------------- 4 and 6. wide lenses
+
+WIDE = (-0.34, 0.12, 0.0, 0.0, 0.0)   # k1, k2, p1, p2, k3: the issue's webcams, f = 450 px at 640 px
+
+
+@pytest.fixture(scope="module")
+def wide_session(tmp_path_factory):
+    """Two wide-lens cameras (f = 450 px on 640 x 480, k1 = -0.34), the board moved over
+    the whole image (30 poses)."""
+    out = tmp_path_factory.mktemp("wide") / "session"
+    cams = bs.front_rig(2, f=450.0, dist=WIDE, radius=520.0, arc_deg=20)
+    gt = bs.write_session(out, cams, bs.board_poses(SPEC, 30, spread=(260, 170, 60), tilt_deg=30, seed=3), SPEC,
+                          min_views=20)
+    return out, gt
+
+
+@pytest.fixture(scope="module")
+def centre_session(tmp_path_factory):
+    """The same lenses with the board held at the image centre only (+-40 mm at 520 mm:
+    the middle half of the image)."""
+    out = tmp_path_factory.mktemp("centre") / "session"
+    cams = bs.front_rig(2, f=450.0, dist=WIDE, radius=520.0, arc_deg=20)
+    gt = bs.write_session(out, cams, bs.board_poses(SPEC, 30, spread=(40, 30, 60), tilt_deg=35, seed=5), SPEC,
+                          min_views=20)
+    return out, gt
+
+
+def _marker_views(folder: Path, spec: BoardSpec):
+    """Per image: chessboard corners' board xy (mm) and pixels, marker corners' board xy
+    and pixels, as OpenCV's CharucoDetector gives them (no checks)."""
+    board = spec.charuco_board()
+    det = cv2.aruco.CharucoDetector(board, cv2.aruco.CharucoParameters(), cv2.aruco.DetectorParameters())
+    pos = {int(b): k for k, b in enumerate(board.getIds().ravel())}
+    out = []
+    for f in sorted(folder.glob("*.png")):
+        cc, ci, mc, mi = det.detectBoard(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE))
+        if ci is None or len(ci) < 8:
+            continue
+        keep = [j for j, m in enumerate(mi.ravel()) if int(m) in pos]
+        mo = np.concatenate([np.asarray(board.getObjPoints()[pos[int(mi.ravel()[j])]])[:, :2] for j in keep])
+        mp = np.concatenate([np.asarray(mc[j]).reshape(4, 2) for j in keep]).astype(np.float64)
+        out.append((spec.object_points()[ci.ravel(), :2], cc.reshape(-1, 2).astype(np.float64), mo, mp))
+    return out
+
+
+def test_marker_check_is_distortion_aware(wide_session, tmp_path):
+    """With k1 = -0.34 the old check (marker corners against ONE homography of all the
+    corners) misses by more than marker_tol (0.035 of a square) in a third or more of the
+    views of the right spec (the issue: 33 of 47); the local check accepts >= 85 % of them,
+    and a 44 mm square spec on the 40 mm board still fails, naming the cause."""
+    src, _ = wide_session
+    tol = Config().marker_tol
+    views = _marker_views(src / "charuco" / "cam00", SPEC)
+    old = []
+    for obj, px, mo, mp in views:   # the check as it was, computed here by hand
+        H, _ = cv2.findHomography(obj, px, 0)
+        p = np.c_[mo, np.ones(len(mo))] @ H.T
+        sq = np.sqrt(abs(np.linalg.det(np.cov(px.T)))) ** 0.5 / np.sqrt(np.linalg.det(np.cov(obj.T))) ** 0.5
+        old.append(np.sqrt(np.mean(np.sum((p[:, :2] / p[:, 2:] - mp) ** 2, axis=1))) / (sq * SPEC.square_mm))
+    assert np.mean(np.array(old) > tol) >= 1 / 3, np.round(old, 3)
+    found = [detect(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), SPEC) for f in sorted((src / "charuco" / "cam00")
+                                                                                      .glob("*.png"))]
+    assert np.mean([d.ok for d in found]) >= 0.85, [d.reason for d in found if not d.ok]
+    wrong = copy_session(src, tmp_path / "w", board={"square_mm": 44.0})
+    with pytest.raises(InputError, match=r"square 44.0 mm.*marker corners disagree with the board spec"):
+        run({"session": DirFolder(wrong)}, FAST)
+
+
+def _lens_error(rig, gt, cam, grid=(32, 24)):
+    """``(gy, gx)`` px: GT and estimated lens over the whole image, after the implied rotation."""
+    from calib.uncertainty import projection_difference_implied
+
+    e, g = rig["cameras"][cam], gt["cameras"][cam]
+    return projection_difference_implied((np.array(g["K"]), np.array(g["dist"])),
+                                         (np.array(e["K"]), np.array(e["dist"])), tuple(g["image_size"]), 520.0,
+                                         *grid)
+
+
+def test_model_choice_on_wide_lenses(wide_session):
+    """Board over the whole image: auto keeps the terms the views support (k3 dropped: its
+    two halves disagree) and the lens is within 0.5 px RMS of the truth over the whole
+    image (3 px at the extreme corners, which no view reaches); the report says which
+    model each camera got and why."""
+    src, gt = wide_session
+    r = run({"session": DirFolder(src)}, FAST)
+    rig = json.loads(r._members["rig.json"]["data"])
+    rows = {row["camera"]: row for row in r.tables["cameras"]["rows"]}
+    for cam in rig["cameras"]:
+        err = _lens_error(rig, gt, cam)
+        assert np.sqrt(np.mean(err ** 2)) <= 0.5 and err.max() <= 3.0, (cam, err.max())
+        assert rows[cam]["model"] in ("k1k2p1p2k3", "k1k2p1p2", "k1k2")
+        assert "halves" in rows[cam]["model_why"]
+    assert r.attrs["models"] == {cam: rows[cam]["model"] for cam in rows}
+
+
+def test_centre_only_board_is_reported_untrustworthy(centre_session):
+    """Board at the image centre only: the 5-term model explodes outside it (the issue's
+    k3 blow-up: > 100 px from the truth at the image's edge, at an RMS of 0.2 px), every
+    model's halves disagree by more than 2 px over the image (the truth is indeed > 1 px
+    off there for each), and the stage fails naming the camera and what to do."""
+    src, gt = centre_session
+    rig = calibrate_session(DirFolder(src), Config(cross_validate=False, distortion_model="k1k2p1p2k3"))[0]
+    assert _lens_error(rig, gt, "cam00").max() > 100 and rig["cameras"]["cam00"]["rms_px"] < 0.3
+    for model in ("k1k2p1p2", "k1k2"):
+        rig = calibrate_session(DirFolder(src), Config(cross_validate=False, distortion_model=model))[0]
+        assert _lens_error(rig, gt, "cam00").max() > 1.0
+    with pytest.raises(InputError, match=r"camera cam00: intrinsics failed: no distortion model is supported by its "
+                                         r"views \(k1k2p1p2k3: halves differ by .* px.*cover more of the image"):
+        run({"session": DirFolder(src)}, FAST)
