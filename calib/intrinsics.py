@@ -171,16 +171,18 @@ def halves_difference(objects, images, fit: IntrinsicsFit, image_size, model: st
 
 
 def choose_model(objects: list[np.ndarray], images: list[np.ndarray], image_size: tuple[int, int], *,
-                 cv_max_px: float, rms_slack: float = 1.15, ladder: tuple[str, ...] = LADDER,
-                 **kw) -> IntrinsicsFit:
+                 cv_max_px: float, cv_fail_px: float | None = None, rms_slack: float = 1.15,
+                 ladder: tuple[str, ...] = LADDER, **kw) -> IntrinsicsFit:
     """The richest distortion model of ``ladder`` that the views support: one whose
     reprojection RMS is within ``rms_slack`` x (+ 0.02 px) of the richest model's (it fits
     the data) and whose two-halves difference (:func:`halves_difference`, RMS over the
     whole image) is at most ``cv_max_px`` (the views pin it down over the image, not only
     where the board was).  Fewer terms where the board covers a patch of the image: a
-    5-term model fitted there explodes outside it.  Raises ValueError naming every model's
-    figures when none passes.  ``kw``: :func:`calibrate_intrinsics`'s options."""
-    notes = []
+    5-term model fitted there explodes outside it.  When none passes, the one whose halves
+    agree best, if within ``cv_fail_px`` (its ``why`` says "not supported"); else ValueError
+    naming every model's figures.  ``kw``: :func:`calibrate_intrinsics`'s options."""
+    cv_fail_px = cv_max_px if cv_fail_px is None else cv_fail_px
+    notes, tried = [], []
     best = None
     for m in ladder:
         fit = calibrate_intrinsics(objects, images, image_size, model=m, **kw)
@@ -189,11 +191,18 @@ def choose_model(objects: list[np.ndarray], images: list[np.ndarray], image_size
             notes.append(f"{m}: RMS {fit.rms_px:.2f} px against {best:.2f} px (does not fit)")
             continue
         cv = halves_difference(objects, images, fit, image_size, m)
+        fit.model, fit.cv_px = m, cv
         if cv is None or cv <= cv_max_px:
-            fit.model, fit.cv_px = m, cv
             fit.why = "; ".join(notes + [f"{m}: " + ("fewer than 6 views, not cross-validated" if cv is None else
                                                      f"halves agree to {cv:.2f} px RMS over the image")])
             return fit
         notes.append(f"{m}: halves differ by {cv:.3g} px RMS over the image")
+        tried.append(fit)
+    ok = [f for f in tried if f.cv_px <= cv_fail_px]
+    if ok:
+        fit = min(ok, key=lambda f: f.cv_px)
+        fit.why = "; ".join(notes) + f"; NOT SUPPORTED (> {cv_max_px:g} px): kept {fit.model}, whose halves agree best"
+        return fit
     raise ValueError("no distortion model is supported by its views (" + "; ".join(notes)
-                     + f"; need <= {cv_max_px:g} px): cover more of the image with the board")
+                     + f"; need <= {cv_max_px:g} px, {cv_fail_px:g} px at worst): cover more of the image with the "
+                       "board")

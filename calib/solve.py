@@ -47,11 +47,11 @@ def solve_rig(dets: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]], obj_pts
               sizes: dict[int, tuple[int, int]], *, model: str = "k1k2p1p2k3", huber_px: float = 1.0,
               outlier_factor: float = 3.0, outlier_px: float = 5.0, min_views: int = 3,
               init: "RigSolution | None" = None, max_iter: int = 100, known: dict | None = None,
-              cv_max_px: float = 1.0) -> RigSolution:
+              cv_max_px: float = 2.0, cv_fail_px: float = 3.5) -> RigSolution:
     """Calibrate the rig.  ``init`` (a previous solution of the same rig) replaces the
     per-camera/spanning-tree initialisation, e.g. for cross-validation halves.
     ``model = "auto"``: each camera's model by :func:`calib.intrinsics.choose_model`
-    (``cv_max_px``; with ``init``, the models it chose).  ``known[c] = (K (3, 3), dist (5,))``:
+    (``cv_max_px``, ``cv_fail_px``; with ``init``, the models it chose).  ``known[c] = (K (3, 3), dist (5,))``:
     camera ``c``'s intrinsics, held fixed (only its pose and the board poses are solved)."""
     cams = sorted(dets)
     n = max(cams) + 1
@@ -71,7 +71,8 @@ def solve_rig(dets: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]], obj_pts
                 return calibrate_intrinsics(objs, imgs, sizes[c], model=init.models[c],
                                             outlier_factor=outlier_factor, min_views=min_views)
             if model == "auto":
-                return choose_model(objs, imgs, sizes[c], cv_max_px=cv_max_px, outlier_factor=outlier_factor,
+                return choose_model(objs, imgs, sizes[c], cv_max_px=cv_max_px, cv_fail_px=cv_fail_px,
+                                    outlier_factor=outlier_factor,
                                     min_views=min_views)
             return calibrate_intrinsics(objs, imgs, sizes[c], model=model,
                                         outlier_factor=outlier_factor, min_views=min_views)

@@ -61,6 +61,10 @@ class Config:
     model_cv_max_px: float = field_doc(2.0, "auto: a model is supported when calibrations on two halves of a "
                                             "camera's views differ by at most this RMS over the whole image (px; "
                                             "each half has half the data, so 2 px means ~1 px for the whole)")
+    model_cv_fail_px: float = field_doc(3.5, "auto: when no model reaches model_cv_max_px, the best one is kept "
+                                             "(and flagged) up to this; beyond it the camera fails (measured: "
+                                             "OpenCV's stereo samples 1.6-3.1 px, the board over a wide lens's "
+                                             "whole image 0.7-1.1 px, only at its centre 3.9-8.6 px)")
     min_corners: int = field_doc(8, "ChArUco detections with fewer corners are rejected (>= 4: a homography "
                                     "needs 4 points)")
     subpix_half_window: int = field_doc(11, "cornerSubPix half window (px), capped at 0.4 x corner spacing")
@@ -102,6 +106,7 @@ class Config:
         if self.distortion_model not in ("auto", *MODELS):
             bad("distortion_model", "auto or one of " + ", ".join(MODELS))
         number("model_cv_max_px", 0, 1000, lo_open=True)
+        number("model_cv_fail_px", self.model_cv_max_px, 1000)
         number("min_corners", 4, 100000, integer=True)
         number("subpix_half_window", 1, 64, integer=True)
         number("homography_tol", 0, 1, lo_open=True)
@@ -538,7 +543,8 @@ def calibrate_session(folder, config: Config):
         try:
             sol = solve_rig(sub, obj, sizes, model=config.distortion_model, huber_px=config.huber_px,
                             outlier_factor=config.view_outlier_factor, outlier_px=config.outlier_px,
-                            min_views=config.min_views, known=kn, cv_max_px=config.model_cv_max_px)
+                            min_views=config.min_views, known=kn, cv_max_px=config.model_cv_max_px,
+                            cv_fail_px=config.model_cv_fail_px)
         except DisconnectedCameras as exc:
             drop([active[k] for k in exc.cams],
                  [f"cameras {', '.join(names[k] for k in exc.cams)} share no board "
@@ -584,7 +590,7 @@ def calibrate_session(folder, config: Config):
     rig["world"] = ("board pose %d of the session" % session["world"]["board_pose"]
                     if wt is not None else f"camera {cams[0]} (no 'world' in session.json)")
     extras = dict(session=session, dets=dets, rejected=rejected, counts=counts, unc_maps=unc_maps,
-                  cross=cross, colour=colour, depth=depth)
+                  cross=cross, colour=colour, depth=depth, model_cv_max_px=config.model_cv_max_px)
     return rig, sol, extras
 
 
@@ -753,6 +759,11 @@ def _metrics(r: Result, rig: dict, sol: RigSolution, ex: dict, used: dict) -> tu
     r.metric("detection_fraction_min", frac, threshold=TH.CALIB_MIN_DETECTION_FRACTION, compare=">=",
              label="lowest fraction of a camera's found boards that passed the checks (a wrong spec or bad "
                    "images; boards not found or mostly out of frame are not counted)")
+    cvs = [f.cv_px for f in sol.fits.values() if f.cv_px is not None]
+    if cvs:
+        r.metric("model_halves_px_max", max(cvs), threshold=ex.get("model_cv_max_px"), unit="px",
+                 label="worst camera's lens model: calibrations on two halves of its views differ by this RMS over "
+                       "the whole image (a model the views do not pin down; see the cameras table's model_why)")
     left = ex["session"].get("left_out", [])
     r.metric("cameras_left_out", len(left), label="cameras left out (see the left_out table)"
              + (": " + ", ".join(c for c, _ in left) if left else ""))

@@ -180,11 +180,19 @@ def check_detection(spec: BoardSpec, ids: np.ndarray, corners: np.ndarray, *, mi
     if res > tol:
         return f"inconsistent homography (corner RMS {res:.2f} px > {tol:.2f} px)"
     if marker_obj is not None and marker_img is not None and len(marker_obj) >= 8:
-        res_m = _marker_residual(obj, corners, marker_obj, marker_img)
+        # Marker corners predicted from the board->image map: one homography of all the
+        # corners averages their noise (small squares) but a wide lens bends the board away
+        # from it; the local ones follow the lens but carry more noise.  A wrong
+        # square_mm / marker_mm ratio misses by a fraction of a square under both, so the
+        # view is rejected only when both miss.
+        Hg, _ = cv2.findHomography(obj.astype(np.float64), corners.astype(np.float64), 0)
+        p = np.c_[marker_obj, np.ones(len(marker_obj))] @ Hg.T
+        res_g = float(np.sqrt(np.mean(np.sum((p[:, :2] / p[:, 2:3] - marker_img) ** 2, axis=1))))
+        res_m = min(res_g, _marker_residual(obj, corners, marker_obj, marker_img))
         tol_m = marker_tol * spec.square_mm * px_per_mm
         if res_m > tol_m:
             return (f"marker corners disagree with the board spec (RMS {res_m:.2f} px > "
-                    f"{tol_m:.2f} px from the nearby corners' homographies: check square_mm/marker_mm)")
+                    f"{tol_m:.2f} px from the corners' homographies, global and local: check square_mm/marker_mm)")
     return None
 
 
