@@ -284,11 +284,13 @@ def detect_session(folder, session: dict, config: Config, failed: dict | None = 
             rejected.append((cam, pose, d.reason))
     session["mirrored_views"] = mirrored
     # A wrong square/marker ratio fails most views' marker check, but the corners' own
-    # noise lets a few through (a 44 mm spec on a 40 mm board, wide lens: 5 of 34):
-    # when most of a camera's found boards fail it, the spec is wrong, not those views.
+    # noise lets a few through (a 44 mm spec on a 40 mm board, wide lens: 5 of 34 pass):
+    # when MARKER_FAIL_FRACTION of a camera's found boards fail it, the spec is wrong, not
+    # those views.  (The right spec on small squares fails it in up to 55 % of the views:
+    # the demo's 1/8-scale session, 24-28 px squares.)
     for ci, cam in enumerate(cams):
         bad = [p for c, p, why in rejected if c == cam and why.startswith("marker corners disagree")]
-        if dets[ci] and len(bad) > len(dets[ci]):
+        if dets[ci] and len(bad) > MARKER_FAIL_FRACTION * (len(bad) + len(dets[ci])):
             why = (f"marker corners disagree with the board spec in most views ({len(bad)} of "
                    f"{len(bad) + len(dets[ci])}): check square_mm/marker_mm; the {len(dets[ci])} that passed are "
                    "dropped with them")
@@ -346,6 +348,10 @@ def detect_session(folder, session: dict, config: Config, failed: dict | None = 
             dets[c] = {}
     return dets, rejected, counts
 
+
+#: Fraction of a camera's found boards failing the marker check above which its board spec
+#: is taken to be wrong and every view of it rejected (see detect_session).
+MARKER_FAIL_FRACTION = 0.75
 
 #: Board images :func:`_square_size_note` measures (spread over the cameras): ~0.1-0.2 s
 #: each at 1/16 scale with the upscaled retries, ~1 s for a 640x480 chessboard not found.

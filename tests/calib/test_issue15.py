@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 
 from calib.evaluate import rig_errors, summary
-from calib.stage import Config, absurd_cameras, calibrate_session, run
+from calib.stage import Config, absurd_cameras, calibrate_session, failed_check, run
 from calib.targets import BoardSpec, detect
+from capture_pipeline.engine.stage import config_from_dict
 from capture_pipeline.engine.testing import DirFolder
 from capture_pipeline.errors import ConfigError, InputError
 from tests.calib import boardsim as bs
@@ -297,3 +298,98 @@ def test_centre_only_board_is_reported_untrustworthy(centre_session):
     with pytest.raises(InputError, match=r"camera cam00: intrinsics failed: no distortion model is supported by its "
                                          r"views \(k1k2p1p2k3: halves differ by .* px.*cover more of the image"):
         run({"session": DirFolder(src)}, FAST)
+
+
+# ---------------------------------------------------------------- 5. known intrinsics
+
+@pytest.mark.parametrize("layout", ["rig.json", "colmap"])
+def test_known_intrinsics_from_a_quarter_of_the_views(rig_session, tmp_path, layout):
+    """The lenses' ground truth given as a previous rig (session.json ``intrinsics``: a
+    folder in the session with a rig.json or a COLMAP model, as calibrate --out writes):
+    from every 4th board pose (8 views a camera) the intrinsics are held exactly and the
+    extrinsics land within 0.3 mm and 0.1 deg of the truth (better than a free
+    calibration from all 30 poses: 0.35 mm, 0.12 deg), where a free calibration from those
+    8 views cannot pin its lenses down (the stage says so)."""
+    from capture_pipeline.exchange import rig as rigio
+
+    src, gt = rig_session
+    front = ["cam00", "cam01", "cam02"]
+    s = copy_session(src, tmp_path / "s", front, poses=set(range(0, 30, 4)))
+    prev = {"units": "mm", "cameras": {c: {**gt["cameras"][c], "colour_matrix": rigio.IDENTITY_COLOUR}
+                                       for c in front}}
+    (s / "lenses" / "colmap").mkdir(parents=True)
+    if layout == "rig.json":
+        (s / "lenses" / "rig.json").write_bytes(rigio.write_rig_json(prev))
+    else:
+        for name, data in rigio.write_colmap_text(prev).items():
+            (s / "lenses" / "colmap" / name).write_bytes(data)
+    with pytest.raises(InputError, match=r"camera cam0\d: intrinsics failed: no distortion model is supported"):
+        run({"session": DirFolder(s)}, FAST)
+    doc = json.loads((s / "session.json").read_text())
+    doc["intrinsics"] = "lenses"
+    (s / "session.json").write_text(json.dumps(doc))
+    rig, sol, ex = calibrate_session(DirFolder(s), FAST)
+    assert all(len(d) == 8 for d in ex["dets"].values())
+    for c in front:
+        np.testing.assert_allclose(rig["cameras"][c]["K"], gt["cameras"][c]["K"], rtol=1e-12)
+        np.testing.assert_allclose(rig["cameras"][c]["dist"], gt["cameras"][c]["dist"], atol=1e-12)
+        assert sol.models[front.index(c)] == "known"
+    e = summary(rig_errors(rig, gt, front))
+    assert e["centre_mm"] <= 0.3 and e["angle_deg"] <= 0.1, e
+    doc["intrinsics"] = "nothing_here"
+    (s / "session.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match=r"session.json intrinsics: no rig under nothing_here/"):
+        run({"session": DirFolder(s)}, FAST)
+
+
+# ---------------------------------------------------------------- 7. config ranges
+
+@pytest.mark.parametrize("key, value, match", [
+    ("min_corners", 3, r"min_corners: expected an integer in \[4, 100000\], found 3"),
+    ("homography_tol", 0.0, r"homography_tol: expected a number in \(0, 1\], found 0.0"),
+    ("marker_tol", float("nan"), r"marker_tol: expected a number, found nan"),
+    ("distortion_model", "k9", r"distortion_model: expected auto or one of k1k2p1p2k3, .*found 'k9'"),
+    ("uncertainty_grid", [24], r"uncertainty_grid: expected \[columns, rows\], integers in \[2, 512\], found \(24,\)"),
+    ("cameras", [], r"cameras: expected at least one camera id"),
+    ("exclude_cameras", ["a", "a"], r"exclude_cameras: expected each camera once"),
+    ("min_views", 2, r"min_views: expected an integer in \[3, 100000\], found 2"),
+    ("model_cv_fail_px", 1.0, r"model_cv_fail_px: expected a number in \[2, 1000\], found 1.0"),
+])
+def test_config_fields_are_range_checked(key, value, match):
+    """One field of each kind (integer, number, name, grid, camera list, a bound tied to
+    another field) out of range is one ConfigError line naming where, the field, the range
+    and the value: --set min_corners=3 used to crash in OpenCV's findHomography (exit 4)."""
+    from calib.stage import STAGE
+
+    with pytest.raises(ConfigError, match=r"^stage calibrate config: " + match) as e:
+        config_from_dict(STAGE.config, {key: value}, "stage calibrate config")
+    assert "\n" not in str(e.value)
+
+
+def test_camera_lists_take_names_separated_by_commas():
+    """--set cameras=cam00,cam02 (a TOML string) and a list give the same config."""
+    from calib.stage import STAGE
+
+    a = config_from_dict(STAGE.config, {"cameras": "cam00, cam02"}, "x")
+    assert a.cameras == ("cam00", "cam02") == config_from_dict(STAGE.config, {"cameras": ["cam00", "cam02"]},
+                                                               "x").cameras
+
+
+# ---------------------------------------------------------------- 8. information, not failures
+
+def test_optional_chart_and_boards_out_of_frame_are_not_failures(rig_session, tmp_path):
+    """No chart: colour_missing is information (no threshold, not red).  Views where the
+    board is not found or mostly out of frame do not count against a camera's detection
+    fraction (what it guards against: views failing the checks); a marker-check failure
+    does."""
+    src, _ = rig_session
+    s = copy_session(src, tmp_path / "s", ["cam00", "cam01", "cam02"])
+    for k in range(8):   # blank frames (the board out of view) in cam00
+        cv2.imwrite(str(s / "charuco" / "cam00" / f"{100 + k:06d}.png"), np.full((480, 640), 77, np.uint8))
+    r = run({"session": DirFolder(s)}, FAST)
+    m = r.metrics["colour_missing"]
+    assert m.value == 3 and m.threshold is None and m.ok is None
+    assert r.metrics["detection_fraction_min"].ok and r.metrics["detection_fraction_min"].value > 0.9
+    assert failed_check("marker corners disagree with the board spec (RMS 2 px)")
+    assert not failed_check("no ChArUco markers found (DICT_4X4_1000, 7x5)")
+    assert not failed_check("too few corners (3 < 8)")
