@@ -8,10 +8,14 @@ projection uncertainty), exports ``colmap/{cameras,images,points3D}.txt``,
 ``opencv/<cam>.yml``, ``metashape/cameras.xml``, and ``calibration.json`` (detections
 used / rejected with reasons, per-camera details), plus QA metrics, tables, figures.
 
-Pipeline: detect corners per image (calib.targets) -> per-camera intrinsics
-(calib.intrinsics) -> camera graph + spanning-tree initial poses (calib.graph) -> one
-global bundle adjustment (calib.bundle) -> covariance-based projection uncertainty and
-two-half cross-validation (calib.uncertainty) -> colour correction (calib.colour).
+Pipeline: detect corners per image (calib.targets; inverted and two-sided boards, the
+marker check on global and local homographies) -> per-camera intrinsics (calib.intrinsics;
+the distortion model each camera's views support, or known intrinsics from a previous rig
+named by session.json ``intrinsics``) -> camera graph + spanning-tree initial poses
+(calib.graph) -> one global bundle adjustment (calib.bundle) -> covariance-based projection
+uncertainty and two-half cross-validation (calib.uncertainty) -> colour correction
+(calib.colour).  Cameras can be chosen (``cameras`` / ``exclude_cameras``) and, under
+``min_cameras``, those that fail are left out and listed (docs/calibration.md).
 """
 
 from __future__ import annotations
@@ -284,16 +288,17 @@ def detect_session(folder, session: dict, config: Config, failed: dict | None = 
             rejected.append((cam, pose, d.reason))
     session["mirrored_views"] = mirrored
     # A wrong square/marker ratio fails most views' marker check, but the corners' own
-    # noise lets a few through (a 44 mm spec on a 40 mm board, wide lens: 5 of 34 pass):
-    # when MARKER_FAIL_FRACTION of a camera's found boards fail it, the spec is wrong, not
-    # those views.  (The right spec on small squares fails it in up to 55 % of the views:
-    # the demo's 1/8-scale session, 24-28 px squares.)
-    for ci, cam in enumerate(cams):
-        bad = [p for c, p, why in rejected if c == cam and why.startswith("marker corners disagree")]
-        if dets[ci] and len(bad) > MARKER_FAIL_FRACTION * (len(bad) + len(dets[ci])):
-            why = (f"marker corners disagree with the board spec in most views ({len(bad)} of "
-                   f"{len(bad) + len(dets[ci])}): check square_mm/marker_mm; the {len(dets[ci])} that passed are "
-                   "dropped with them")
+    # noise lets some through (a 44 mm spec on a 40 mm board, wide lenses: 8 of 30 in one
+    # camera, 0 of 27 in the other): the board is one for the whole session, so when
+    # MARKER_FAIL_FRACTION of all the found boards fail the check, the spec is wrong, not
+    # those views, and every view is rejected.  (The right spec fails it in 7 % of the
+    # wide-lens views, and in 45 % on small squares: the demo's 1/8-scale session, 24-28 px.)
+    bad = [(c, p) for c, p, why in rejected if why.startswith("marker corners disagree")]
+    n_found = len(bad) + sum(len(d) for d in dets.values())
+    if bad and len(bad) > MARKER_FAIL_FRACTION * n_found:
+        why = (f"marker corners disagree with the board spec in {len(bad)} of the session's {n_found} found boards: "
+               "check square_mm/marker_mm (this view passed, the spec did not)")
+        for ci, cam in enumerate(cams):
             rejected += [(cam, p, why) for p in sorted(dets[ci])]
             dets[ci] = {}
     seen = [cams[c] for c in dets if counts[cams[c]]]
@@ -349,9 +354,10 @@ def detect_session(folder, session: dict, config: Config, failed: dict | None = 
     return dets, rejected, counts
 
 
-#: Fraction of a camera's found boards failing the marker check above which its board spec
-#: is taken to be wrong and every view of it rejected (see detect_session).
-MARKER_FAIL_FRACTION = 0.75
+#: Fraction of a session's found boards failing the marker check above which its board spec
+#: is taken to be wrong and every view rejected (see detect_session: 85 % for a 44 mm spec
+#: on a 40 mm board, 45 % for the right spec on small squares).
+MARKER_FAIL_FRACTION = 0.7
 
 #: Board images :func:`_square_size_note` measures (spread over the cameras): ~0.1-0.2 s
 #: each at 1/16 scale with the upscaled retries, ~1 s for a 640x480 chessboard not found.

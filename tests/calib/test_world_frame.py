@@ -55,6 +55,12 @@ def test_calibrated_rig_is_in_the_ground_truth_world_frame(data):
     assert max(d_mm) < 2.0, d_mm
     assert max(d_px) < 0.5, d_px
     assert rig["world"].startswith("board pose")
+    # the demo's session (issue 15 item 8): a newcomer's first report carries no red figure
+    # that means nothing: boards out of frame no longer count against the detection fraction
+    # (it read 0.25 < 0.3), and the chart, present here, is optional information anyway
+    red = {k: m.value for k, m in r.metrics.items() if m.ok is False}
+    assert not red, red
+    assert r.metrics["detection_fraction_min"].value >= 0.3
 
 
 def test_world_pose_not_detected_is_an_error(data, tmp_path):
