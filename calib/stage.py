@@ -364,15 +364,20 @@ MARKER_FAIL_FRACTION = 0.7
 SQUARE_SAMPLE_IMAGES = 4
 
 
-#: Rejections that mean the board was not found, or too little of it is in frame: not
-#: held against a camera by the detection-fraction metric.
-NOT_FOUND = ("no ChArUco markers found", "too few corners", "markers but no corners", "chessboard found")
+#: Rejections not held against a camera by the detection-fraction metric: the board not
+#: found, or too little of it in frame; and a single view's marker check, whose failures
+#: on the right spec are corner noise on small squares (45 % of the demo's 24-28 px
+#: views): a wrong spec is judged over the whole session (MARKER_FAIL_FRACTION), and then
+#: every view is rejected with a reason that does count.
+NOT_COUNTED = ("no ChArUco markers found", "too few corners", "markers but no corners", "chessboard found",
+               "marker corners disagree with the board spec (RMS")
 
 
 def failed_check(reason: str) -> bool:
-    """Whether a rejected view's ``reason`` is a failed check (marker corners, homography,
-    outlier view), not a board that was not found (:data:`NOT_FOUND`)."""
-    return not any(k in reason for k in NOT_FOUND)
+    """Whether a rejected view's ``reason`` counts against its camera: a failed check
+    (homography, outlier view, disagreement with the other cameras, a session-wide wrong
+    spec), not a board that was not found (:data:`NOT_COUNTED`)."""
+    return not any(k in reason for k in NOT_COUNTED)
 
 
 def _square_size_note(folder, spec: BoardSpec, size: tuple[int, int], images: list, found: dict

@@ -35,14 +35,14 @@ CALIB_DE_REFERENCE_MAX = 1.5
 #: Mean CIEDE2000 between any two cameras' corrected patches (issue 4): cameras must
 #: agree with each other better than with the printed chart.
 CALIB_DE_BETWEEN_MAX = 1.0
-#: Minimum fraction of a camera's board detections that pass the checks (marker corners,
-#: homography, view outliers, agreement with the other cameras): what it guards against
-#: is a spec or images systematically wrong for one camera (a wrong square size shows as
-#: most views failing the marker check; blur or a moving board as view outliers).  Images
-#: where the board is not found or too little of it is in frame (no markers, too few
-#: corners: a board half out of frame, as an operator covering the image's corners
-#: shoots) are not counted: they say nothing against the views that were found, and the
-#: simulator's own session loses 3/4 of some cameras' images that way at 1/8 scale.
+#: Minimum fraction of a camera's board detections that pass the checks (homography, view
+#: outliers, agreement with the other cameras, a session-wide wrong spec): what it guards
+#: against is images systematically wrong for one camera (blur, a moving board, a camera
+#: out of sync) or a wrong board spec.  Images where the board is not found or too little
+#: of it is in frame (no markers, too few corners: a board half out of frame, as an
+#: operator covering the image's corners shoots) are not counted, nor is one view's marker
+#: check (corner noise on small squares fails it in 45 % of the demo's right-spec views; a
+#: wrong spec is judged over the whole session): the demo's session read 0.25, then 0.296.
 CALIB_MIN_DETECTION_FRACTION = 0.3
 #: A camera whose bundle-adjusted reprojection RMS exceeds this (px; 6 x CALIB_RMS_MAX_PX)
 #: is not calibrated but failed (a lens model that cannot fit, views of another board):

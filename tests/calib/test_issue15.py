@@ -380,8 +380,8 @@ def test_camera_lists_take_names_separated_by_commas():
 def test_optional_chart_and_boards_out_of_frame_are_not_failures(rig_session, tmp_path):
     """No chart: colour_missing is information (no threshold, not red).  Views where the
     board is not found or mostly out of frame do not count against a camera's detection
-    fraction (what it guards against: views failing the checks); a marker-check failure
-    does."""
+    fraction (what it guards against: views failing the checks), nor does one view's marker
+    check (corner noise on small squares; a wrong spec is judged over the session)."""
     src, _ = rig_session
     s = copy_session(src, tmp_path / "s", ["cam00", "cam01", "cam02"])
     for k in range(8):   # blank frames (the board out of view) in cam00
@@ -390,6 +390,8 @@ def test_optional_chart_and_boards_out_of_frame_are_not_failures(rig_session, tm
     m = r.metrics["colour_missing"]
     assert m.value == 3 and m.threshold is None and m.ok is None
     assert r.metrics["detection_fraction_min"].ok and r.metrics["detection_fraction_min"].value > 0.9
-    assert failed_check("marker corners disagree with the board spec (RMS 2 px)")
+    assert failed_check("inconsistent homography (corner RMS 9.00 px > 3.00 px)")
+    assert failed_check("marker corners disagree with the board spec in 46 of the session's 54 found boards: check")
+    assert not failed_check("marker corners disagree with the board spec (RMS 0.90 px > 0.82 px from ...)")
     assert not failed_check("no ChArUco markers found (DICT_4X4_1000, 7x5)")
     assert not failed_check("too few corners (3 < 8)")
