@@ -453,24 +453,30 @@ _RIG_FILES = (("rig.json", None), ("colmap/cameras.txt", "colmap/images.txt"), (
               ("cameras.xml", None))
 
 
-def known_intrinsics(folder, session: dict, cams: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """``{cam: (K, dist)}`` from the previous rig session.json's ``intrinsics`` names (a
-    folder inside the session: rig.json, a COLMAP text model, or a Metashape cameras.xml,
-    read by capture_pipeline.exchange.rig), for the cameras of ``cams`` it holds; {}
-    without one.  Lenses are calibrated once, extrinsics per session: these intrinsics are
-    held fixed and only the poses are solved."""
-    sub = session.get("intrinsics")
+def known_intrinsics(folder, session: dict, cams: list[str],
+                     rig_folder=None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{cam: (K, dist)}`` from a previous rig, for the cameras of ``cams`` it holds; {}
+    without one.  The rig is ``rig_folder`` (the stage's optional raw ``intrinsics`` input:
+    ``capture-pipeline calibrate --intrinsics RIG``, a rig's ``intrinsics`` key in
+    workspace.toml), else the folder inside the session that session.json's ``intrinsics``
+    names: rig.json, a COLMAP text model, or a Metashape cameras.xml, read by
+    capture_pipeline.exchange.rig.  Lenses are calibrated once, extrinsics per session: these
+    intrinsics are held fixed and only the poses are solved."""
     where = f"{folder.location}/session.json"
-    if sub is None:
-        return {}
-    if not isinstance(sub, str) or sub.startswith("/") or ".." in sub.split("/"):
-        raise InputError(f"{where} intrinsics: expected a folder inside the session holding a previous rig "
-                         f"(rig.json, a COLMAP model or cameras.xml), found {sub!r}")
-    sub = sub.strip("/")
+    if rig_folder is not None:
+        folder, sub, where = rig_folder, "", f"{rig_folder.location} (--intrinsics)"
+    else:
+        sub = session.get("intrinsics")
+        if sub is None:
+            return {}
+        if not isinstance(sub, str) or sub.startswith("/") or ".." in sub.split("/"):
+            raise InputError(f"{where} intrinsics: expected a folder inside the session holding a previous "
+                             f"rig (rig.json, a COLMAP model or cameras.xml), found {sub!r}")
+        sub = sub.strip("/")
     files = set(folder.files())
     rig = None
     for a, b in _RIG_FILES:
-        pa, pb = f"{sub}/{a}", f"{sub}/{b}" if b else None
+        pa, pb = (f"{sub}/{a}", f"{sub}/{b}" if b else None) if sub else (a, b)
         if pa not in files or (pb and pb not in files):
             continue
         loc = f"{folder.location}/{pa}"
@@ -483,7 +489,7 @@ def known_intrinsics(folder, session: dict, cams: list[str]) -> dict[str, tuple[
             rig = rigio.read_metashape_xml(folder.read_bytes(pa), loc)
         break
     if rig is None:
-        raise InputError(f"{where} intrinsics: no rig under {sub}/ (expected rig.json, a COLMAP text model "
+        raise InputError(f"{where} intrinsics: no rig under {sub or '.'}/ (expected rig.json, a COLMAP text model "
                          "(cameras.txt + images.txt, at the top, under colmap/ or sparse/0/) or cameras.xml)")
     out = {}
     for cam in cams:
@@ -526,8 +532,9 @@ def absurd_cameras(sol: RigSolution) -> dict[int, str]:
     return out
 
 
-def calibrate_session(folder, config: Config):
-    """All the maths of the stage on a RawFolder; returns (rig dict, details dict, solution, extras)."""
+def calibrate_session(folder, config: Config, intrinsics=None):
+    """All the maths of the stage on a RawFolder (``intrinsics``: a previous rig's RawFolder
+    whose intrinsics are held fixed); returns (rig dict, details dict, solution, extras)."""
     session = read_session(folder)
     where = f"{folder.location}/session.json"
     declared = list(session["cameras"])
@@ -536,7 +543,7 @@ def calibrate_session(folder, config: Config):
     W, H = session["resolution"]
     session["cameras"] = chosen
     failed: dict | None = {} if config.min_cameras else None
-    known = known_intrinsics(folder, session, chosen)
+    known = known_intrinsics(folder, session, chosen, intrinsics)
     dets, rejected, counts = detect_session(folder, session, config, failed)
     obj = spec.object_points()
     need = config.min_cameras or len(chosen)
@@ -702,7 +709,7 @@ def _colour(folder, session, config, cams):
 
 def run(inputs, config: Config) -> Result:
     folder = inputs["session"]
-    rig, sol, ex = calibrate_session(folder, config)
+    rig, sol, ex = calibrate_session(folder, config, inputs.get("intrinsics"))
     return build_result(rig, sol, ex, config)
 
 
@@ -863,6 +870,7 @@ def _figures(r: Result, sol: RigSolution, ex: dict) -> None:
                  caption="chart patches per camera before / after colour correction")
 
 
-STAGE = register(Stage(name="calibrate", level="rig", inputs=(Raw("session"),), config=Config,
+STAGE = register(Stage(name="calibrate", level="rig", inputs=(Raw("session"), Raw("intrinsics", optional=True)),
+                       config=Config,
                        version=VERSION, run=run, module=__name__,
                        doc="rig calibration: intrinsics, extrinsics (one bundle adjustment), colour correction"))

@@ -351,9 +351,13 @@ def ingest(capture_dir: Path, out: Optional[Path] = typer.Option(None, help="wri
 
 @app.command()
 def calibrate(session_dir: Path, out: Path = typer.Option(..., help="write the rig's exports and report here"),
+              intrinsics: Optional[Path] = typer.Option(
+                  None, help="a previous rig (rig.json, a COLMAP text model or a Metashape cameras.xml, as "
+                  "import_rig reads) whose cameras' intrinsics are held fixed: only the poses are solved"),
               store: Optional[str] = StoreOpt, set_: Optional[List[str]] = SetOpt):
     """Calibrate a rig from a calibration session folder."""
-    _standalone("calibrate", {"session": session_dir}, out, store, _parse_set(set_, "calibrate"))
+    raws = {"session": session_dir, **({"intrinsics": intrinsics} if intrinsics is not None else {})}
+    _standalone("calibrate", raws, out, store, _parse_set(set_, "calibrate"))
 
 
 @app.command()

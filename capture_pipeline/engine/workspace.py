@@ -10,6 +10,7 @@ A workspace is a folder holding ``workspace.toml``::
     [rigs.<rig_id>]
     session = "path"         # calibration session folder (raw input "session")
     rig_dir = "path"         # or an exported rig (COLMAP text / rig.json) to import
+    intrinsics = "path"      # a previous rig whose intrinsics calibrate holds fixed
 
     [subjects.<subject_id>]
     capture = "path"         # subject capture folder
@@ -40,7 +41,7 @@ from pathlib import Path
 
 from capture_pipeline.errors import ConfigError
 
-RIG_RAW_KINDS = ("session", "rig_dir")
+RIG_RAW_KINDS = ("session", "rig_dir", "intrinsics")
 DATASET_RAW_KINDS = ("template",)
 SUBJECT_RAW_KINDS = ("capture", "meshes", "registration", "template", "gt_textures", "gt_tracking")
 EXECUTORS = ("serial", "process", "dask")
@@ -147,7 +148,7 @@ def load(path: str | os.PathLike, check_paths: bool = True) -> Workspace:
                 o.overrides = {s: dict(_expect_table(c, f"{where}.{s}")) for s, c in _expect_table(v, where).items()}
             else:
                 raise ConfigError(f"{where}: unknown key; expected one of {', '.join(RIG_RAW_KINDS)}, stages")
-        if not o.raws:
+        if "session" not in o.raws and "rig_dir" not in o.raws:
             raise ConfigError(f"{f} [rigs.{rid}]: expected 'session' (a calibration session folder) or 'rig_dir'")
         ws.rigs[rid] = o
     for sid, t in _expect_table(data.get("subjects", {}), f"{f} [subjects]").items():

@@ -305,7 +305,8 @@ def test_centre_only_board_is_reported_untrustworthy(centre_session):
 @pytest.mark.parametrize("layout", ["rig.json", "colmap"])
 def test_known_intrinsics_from_a_quarter_of_the_views(rig_session, tmp_path, layout):
     """The lenses' ground truth given as a previous rig (session.json ``intrinsics``: a
-    folder in the session with a rig.json or a COLMAP model, as calibrate --out writes):
+    folder in the session with a rig.json or a COLMAP model, as calibrate --out writes; or
+    the stage's raw ``intrinsics`` input, ``calibrate --intrinsics RIG``):
     from every 4th board pose (8 views a camera) the intrinsics are held exactly and the
     extrinsics land within 0.3 mm and 0.1 deg of the truth (better than a free
     calibration from all 30 poses: 0.35 mm, 0.12 deg), where a free calibration from those
@@ -336,6 +337,17 @@ def test_known_intrinsics_from_a_quarter_of_the_views(rig_session, tmp_path, lay
         assert sol.models[front.index(c)] == "known"
     e = summary(rig_errors(rig, gt, front))
     assert e["centre_mm"] <= 0.3 and e["angle_deg"] <= 0.1, e
+    # the same previous rig as the stage's raw input (calibrate --intrinsics RIG, a rig's
+    # `intrinsics` in workspace.toml), with session.json naming none: the same solution
+    del doc["intrinsics"]
+    (s / "session.json").write_text(json.dumps(doc))
+    lenses = s / "lenses" / ("rig.json" if layout == "rig.json" else "colmap")
+    via_raw = calibrate_session(DirFolder(s), FAST, DirFolder(lenses))[0]
+    for c in front:
+        np.testing.assert_array_equal(via_raw["cameras"][c]["K"], rig["cameras"][c]["K"])
+        np.testing.assert_allclose(via_raw["cameras"][c]["t"], rig["cameras"][c]["t"], atol=1e-9)
+    with pytest.raises(InputError, match=r"\(--intrinsics\) intrinsics: no rig under \./"):
+        calibrate_session(DirFolder(s), FAST, DirFolder(s / "lenses" / "colmap" if layout == "rig.json" else s))
     doc["intrinsics"] = "nothing_here"
     (s / "session.json").write_text(json.dumps(doc))
     with pytest.raises(InputError, match=r"session.json intrinsics: no rig under nothing_here/"):
