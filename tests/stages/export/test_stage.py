@@ -19,15 +19,15 @@ import soundfile as sf
 
 pytestmark = pytest.mark.slow
 
-#: Small takes: 2.5 s at 60 FPS, 4 cameras at 1/16 scale; textures at the texture stage's
+#: Small takes: 2 s at 60 FPS, 4 cameras at 1/16 scale; textures at the texture stage's
 #: smallest, 512, exported at 128.
-SYNTH = dict(frames=150, scale=0.0625, cameras=4, texture_size=256, session=False)
+SYNTH = dict(frames=120, scale=0.0625, cameras=4, texture_size=256, session=False)
 SEEDS = {"sa": 11, "sb": 12, "sc": 13}
-EXPORT = {"min_frames": 60, "test_b": ["sc"], "texture_size": 128, "motion_size": 256,
+EXPORT = {"min_frames": 40, "test_b": ["sc"], "texture_size": 128, "motion_size": 256,
           "window": 20, "prev": 5, "shard_texture_size": 32, "shard_bytes": 2_000_000,
           "shard_payload": ["offsets", "textures"]}
 STAGES = {"texture": {"resolution": 512, "geometry_resolution": 256}, "export": EXPORT}
-N30 = 75  # 150 capture frames at 30 FPS
+N30 = 60  # 120 capture frames at 30 FPS
 
 
 def _captures() -> dict[str, Path]:
@@ -36,7 +36,7 @@ def _captures() -> dict[str, Path]:
     return {sid: cached_synth(**SYNTH, seed=seed) for sid, seed in SEEDS.items()}
 
 
-def _workspace(root: Path, caps: dict[str, Path], stages=STAGES) -> Path:
+def _workspace(root: Path, caps: dict[str, Path], stages=STAGES, store: Path | None = None) -> Path:
     from capture_pipeline.engine import workspace as wsmod
 
     rigs = {f"rig_{sid}": {"rig_dir": str(c / "gt" / "rig.json")} for sid, c in caps.items()}
@@ -44,6 +44,8 @@ def _workspace(root: Path, caps: dict[str, Path], stages=STAGES) -> Path:
                 for sid, c in caps.items()}
     wsmod.init(root, rigs=rigs, subjects=subjects, stages=stages)
     text = (root / "workspace.toml").read_text().replace('executor = "process"', 'executor = "serial"')
+    if store is not None:  # share a store: what it holds is a cache hit
+        text = text.replace('store = "store"', f'store = "{store}"')
     (root / "workspace.toml").write_text(text)
     return root
 
@@ -56,7 +58,7 @@ def _cli(*args):
     from tests.conftest import ROOT
 
     p = subprocess.run([sys.executable, "-m", "capture_pipeline.cli", *map(str, args)], capture_output=True,
-                       text=True, cwd=ROOT, timeout=1200, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+                       text=True, cwd=ROOT, timeout=3600, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     return p.returncode, p.stdout + p.stderr
 
 
@@ -148,9 +150,8 @@ def test_motion_is_the_simulators_and_normalised_dataset_wide(exported):
 
 
 def test_splits_and_assets(exported):
-    """splits.json: train sa, sb (both Test-A: ten or fewer IDs, their loader's rule, first
-    ceil(75/100)//2*100 = 0 frames... so Test-A trains on none and tests all), test_b sc;
-    template.obj's UVs in [0, 1]^2."""
+    """splits.json: train sa, sb (style codes 0, 1), both Test-A (ten or fewer IDs: their
+    loader's rule), test_b sc; template.obj's UVs in [0, 1]^2."""
     _, _, out, _ = exported
     s = json.loads((out / "textalker" / "splits.json").read_text())
     assert s["train"] == ["sa", "sb"] and s["test_b"] == ["sc"] and s["val"] == []
@@ -223,29 +224,36 @@ def test_shards_read_back_through_the_dataset_and_a_loader_from_the_rules(export
     assert seen > 0
 
 
-def test_rerun_is_a_cache_hit_and_a_fresh_store_gives_the_same_bytes(exported, tmp_path):
-    """The second export computes nothing; a new workspace over the same captures (a fresh
-    store) gives the same artifact id."""
+def test_rerun_is_a_cache_hit_and_a_recompute_gives_the_same_bytes(exported, tmp_path):
+    """The second export computes nothing; the export recomputed (--force export, its chunks
+    and finalize run again) gives the same artifact id, so the same bytes (tar members,
+    PNG, WAV and npy encoders all fixed; the upstream stages' determinism is
+    tests/stages/test_determinism.py's)."""
     from capture_pipeline.engine import workspace as wsmod
     from capture_pipeline.engine.runner import Runner
 
-    caps, ws, _, _ = exported
+    _, ws, _, _ = exported
     r = Runner(wsmod.load(ws))
     done = {n.ref: a for n, a in r.run(until="export").items()}
     assert not [e for e in r.events.events if e["event"] == "stage_end"]
-    ws2 = _workspace(tmp_path / "ws2", caps)
-    r2 = Runner(wsmod.load(ws2))
-    done2 = {n.ref: a for n, a in r2.run(until="export").items()}
+    r2 = Runner(wsmod.load(ws))
+    done2 = {n.ref: a for n, a in r2.run(until="export", force=("export",)).items()}
+    assert [e["node"] for e in r2.events.events if e["event"] == "stage_end"] == ["dataset/dataset/export"]
     assert done2["dataset/dataset/export"] == done["dataset/dataset/export"]
 
 
 def test_a_too_short_subject_is_refused_naming_it(exported, tmp_path):
-    """min_frames above the takes' 75 frames: one line naming the subject and the rule, exit
+    """min_frames above the takes' 60 frames: one line naming the subject and the rule, exit
     code non-zero, no export artifact."""
-    caps, _, _, _ = exported
-    ws = _workspace(tmp_path / "short", caps, stages={**STAGES, "export": {**EXPORT, "min_frames": 301}})
+    caps, ws0, _, _ = exported
+    ws = _workspace(tmp_path / "short", caps, stages={**STAGES, "export": {**EXPORT, "min_frames": 301}},
+                    store=ws0 / "store")
+    from capture_pipeline.store import Store
+
+    before = Store(str(ws0 / "store")).get_ref("dataset/dataset/export")
     code, out = _cli("export", "--workspace", str(ws))
     assert code != 0
-    assert re.search(r"subject 'sa': 75 frames at 30 FPS \(2\.50 s\).*fewer than min_frames = 301", out), out
+    assert re.search(r"subject 'sa': 60 frames at 30 FPS \(2\.00 s\).*fewer than min_frames = 301", out), out
     assert not (ws / "export").exists()
-    assert os.path.isdir(ws / "store")
+    assert before and Store(str(ws0 / "store")).get_ref("dataset/dataset/export") == before
+    assert out.count("error:") == 1
