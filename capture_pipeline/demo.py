@@ -152,8 +152,13 @@ def main(argv: list[str] | None = None) -> int:
         runner = Runner(ws, executor=ex, events=EventLog(ws.log_dir / "events.jsonl"))
         try:
             done = runner.run()
-            # the dataset's package (every subject together) is built only when asked for
-            done.update(runner.run(until="export"))
+            # the dataset's package (every subject together) is built only when asked for, and
+            # only from takes as long as its (scaled-down) length rule
+            if args.frames // 2 >= DEMO_EXPORT["min_frames"]:
+                done.update(runner.run(until="export"))
+            else:
+                print(f"[demo] export skipped: {args.frames} frames give {args.frames // 2} at 30 FPS, "
+                      f"under the demo's min_frames = {DEMO_EXPORT['min_frames']}")
         finally:
             ex.close()
     except PipelineError as exc:
