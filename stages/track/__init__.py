@@ -50,7 +50,7 @@ from capture_pipeline.errors import StageError
 from capture_pipeline.thresholds import CHUNK_FRAMES, TRACK_DIVERGENCE_MIN_FRAMES, TRACK_DIVERGENCE_RATIO
 
 #: Part of every action key.
-VERSION = "1"
+VERSION = "2"
 
 
 class TrackDivergence(StageError):
@@ -82,6 +82,11 @@ class Config:
                                                "identity and expressions to the views' silhouettes "
                                                "after the landmark registration (0: none); measured "
                                                "8.4 -> 3.3 mm mean on the seed-100 capture")
+    silhouette_expressions: bool = field_doc(False, "also fit the 53 expression weights to the "
+                                                    "silhouettes (False: the landmark fit's held); "
+                                                    "on the seed-100 capture fitting them moved the "
+                                                    "lips 9 mm up: frame A 4.8 mm mean, lips 10.2, "
+                                                    "against 3.2 and 4.5 held")
     reference_rounds: int = field_doc(1, "multi-view consensus rounds refining frame A's "
                                          "registered mesh (0: the registration as is; measured "
                                          "3.7 -> 3.45 mm for the first round, ~10 s, 3.40 after three)")

@@ -334,7 +334,8 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         V0 = reg.vertices.astype(np.float64)
         if cfg.silhouette_iterations:
             sil = fit_silhouettes(tpl, cams, lin, reg.R, reg.t, reg.identity, reg.expressions,
-                                  SilhouetteConfig(iterations=cfg.silhouette_iterations))
+                                  SilhouetteConfig(iterations=cfg.silhouette_iterations,
+                                                   fit_expressions=cfg.silhouette_expressions))
             Rh, th, V0 = sil.R, sil.t, sil.vertices
         V0, _ = refine_reference(V0, lin, cams, tpl, weights, f, cfg)
         raw, closure = measure_closure(imgs, cams, Rh, th, a, b)

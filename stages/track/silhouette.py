@@ -56,7 +56,10 @@ class SilhouetteConfig:
     """``scale`` of the views the fit works at; ``iterations``; ``chroma`` the segmentation's
     chromaticity distance; ``rim_cos``; ``lambda_identity``, ``lambda_expression`` (px^2 per
     unit weight^2); ``identity_bound``; ``min_area``, ``max_area`` the share of a view a
-    usable silhouette covers (else the view is left out)."""
+    usable silhouette covers (else the view is left out); ``fit_expressions``: False holds
+    the start's expression weights (the outline says little of the mouth's shape: fitting
+    the 53 weights to it moved the lips 9 mm up on the seed-100 capture, lips 6.1 -> 10.2 mm
+    mean, against 4.5 mm held)."""
 
     scale: float = 0.5
     iterations: int = 15
@@ -67,6 +70,7 @@ class SilhouetteConfig:
     identity_bound: float = 4.0
     min_area: float = 0.01
     max_area: float = 0.9
+    fit_expressions: bool = False
 
 
 def segment(image: np.ndarray, chroma: float = 0.03) -> np.ndarray:
@@ -122,7 +126,8 @@ def fit_silhouettes(template: Template, cameras: Sequence, images: Sequence[np.n
     EX = (np.asarray(template.expression_deltas, np.float64) if template.expression_deltas is not None
           else np.zeros((0,) + N.shape))
     K, E = len(ID), len(EX)
-    P = 6 + K + E
+    Ef = E if config.fit_expressions else 0      # expression weights in the fit
+    P = 6 + K + Ef
     faces = np.asarray(template.faces)
     R, t = np.asarray(R, np.float64).copy(), np.asarray(t, np.float64).copy()
     c = np.asarray(identity, np.float64).copy()
@@ -146,7 +151,7 @@ def fit_silhouettes(template: Template, cameras: Sequence, images: Sequence[np.n
     history: list[tuple[int, float]] = []
     if len(views) < 3:
         return SilhouetteFit(R, t, c, e, model(), (), tuple(masks))
-    prior = np.r_[np.zeros(6), np.full(K, config.lambda_identity), np.full(E, config.lambda_expression)]
+    prior = np.r_[np.zeros(6), np.full(K, config.lambda_identity), np.full(Ef, config.lambda_expression)]
     for _ in range(config.iterations):
         V = model()
         nrm = vertex_normals(V, faces)
@@ -177,7 +182,7 @@ def fit_silhouettes(template: Template, cameras: Sequence, images: Sequence[np.n
             B[:, 3:6] = a
             aR = a @ R
             B[:, 6:6 + K] = np.einsum("nj,knj->nk", aR, ID[:, rim])
-            if E:
+            if Ef:
                 B[:, 6 + K:] = np.einsum("nj,knj->nk", aR, EX[:, rim])
             hub = np.where(np.abs(r) < 2.0, 1.0, 2.0 / np.maximum(np.abs(r), 1e-9))
             H += (B * hub[:, None]).T @ B
@@ -187,13 +192,13 @@ def fit_silhouettes(template: Template, cameras: Sequence, images: Sequence[np.n
         if not n_rim:
             break
         H += np.diag(prior)
-        g += prior * np.r_[np.zeros(6), c, e - e0]
+        g += prior * np.r_[np.zeros(6), c, (e - e0)[:Ef]]
         H += 1e-3 * np.diag(np.diag(H)) + 1e-9 * np.eye(P)
         step = -np.linalg.solve(H, g)
         R = rotmat(step[:3]) @ R
         t = t + step[3:6]
         c = np.clip(c + step[6:6 + K], -config.identity_bound, config.identity_bound)
-        if E:
+        if Ef:
             e = np.clip(e + step[6 + K:], 0.0, 1.0)
         history.append((n_rim, float(np.median(np.concatenate(absr)))))
     return SilhouetteFit(R, t, c, e, model(), tuple(history), tuple(masks))

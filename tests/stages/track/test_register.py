@@ -284,11 +284,26 @@ def derive_asset() -> dict:
 
 @pytest.mark.slow
 def test_correspondence_asset_reproduces():
+    """The recipe, run on today's simulator, finds the same places on the template: for the
+    FaceMesh landmarks both keep (at least 30), the template vertices agree within 5 mm at
+    the 90th percentile.  Not the same vertex ids: the asset was derived on the simulator
+    before its shape offset became normal (commit 7ebbb46); re-derived after it, 37 of 104
+    landmarks are kept by both, their vertices 1.0 mm apart at the median, 3.9 at the 90th
+    percentile, and the landmark registration of seed 3 got worse (3.0 -> 3.8 mm mean), so
+    the asset was kept.  A broken recipe (a wrong index map, another template) is tens of
+    mm off."""
     pytest.importorskip("mediapipe")
+    from capture_pipeline.exchange.template import default_template
+
     new = derive_asset()
     old = lmk.load_correspondence()
-    same = set(zip(new["facemesh"], new["vertex"])) & set(zip(old.facemesh.tolist(), old.vertex.tolist()))
-    assert len(same) >= 0.9 * max(len(new["facemesh"]), len(old.facemesh))
+    V = default_template().vertices.astype(np.float64)
+    a = dict(zip(old.facemesh.tolist(), old.vertex.tolist()))
+    b = dict(zip(new["facemesh"], new["vertex"]))
+    common = sorted(set(a) & set(b))
+    assert len(common) >= 30, len(common)
+    d = np.array([np.linalg.norm(V[a[k]] - V[b[k]]) for k in common])
+    assert np.percentile(d, 90) <= 5.0, np.percentile(d, 90)
 
 
 if __name__ == "__main__" and "--derive" in sys.argv:

@@ -38,8 +38,9 @@ def test_masks_match_the_true_silhouettes(cap):
 
 
 def test_fit_from_the_landmark_registration_halves_the_error(cap):
-    """Mean error over the tracked vertices at least halved (measured 8.4 -> 3.3 mm) and
-    below 4 mm; the silhouette residual's median under 1.5 px at the fit's scale."""
+    """Mean error over the tracked vertices at least halved (measured 7.4 -> 3.3 mm with the
+    landmark fit's expressions held, the default; 4.9 mm when the 53 weights are fitted too)
+    and below 4 mm; the silhouette residual's median under 1.5 px at the fit's scale."""
     from capture_pipeline.exchange.images import read_image
     from stages.track.register import register_frame
 
