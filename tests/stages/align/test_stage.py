@@ -146,23 +146,6 @@ def _signed_errors(perf, out) -> tuple[np.ndarray, np.ndarray]:
     return np.degrees((C.inv() * RE).as_rotvec()), C.inv().apply(tE - tE.mean(axis=0))
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13's |corr(pose error, jawOpen)| < 0.2 is not met literally on this "
-                   "take: r = 0.23 (angle), -0.09 (translation) on errors of 0.0003 deg / 0.0007 mm. Cause "
-                   "(docs/align.md): the error is the soft tissue of fixtures.deform on the stable region, 10x "
-                   "of it driven by the head's accelerations, not by the jaw (speech-driven soft tissue alone: "
-                   "0.00006 deg); those drive signals correlate with this take's jaw track by chance (|r| up to "
-                   "0.42 over 3 s of smooth sway), and the sign and size of r follow the take, not the estimator "
-                   "(15 s takes: -0.12 seed 3, 0.33 seed 4; a 30 mm dilated stable region: -0.22 seed 4)")
-def test_pose_error_magnitude_uncorrelated_with_jaw(gt):
-    """The issue's literal bound: |r| < 0.2 between the per-frame pose error (angle,
-    translation length) and the jaw-open weight."""
-    _, perf, _, _, jaw, out = gt
-    ang, dt, _, _ = _pose_errors(perf, out)
-    r_ang, r_t = np.corrcoef(ang, jaw)[0, 1], np.corrcoef(dt, jaw)[0, 1]
-    print(f"corr with jawOpen: {r_ang:.3f} (angle), {r_t:.3f} (translation)")
-    assert abs(r_ang) < JAW_R and abs(r_t) < JAW_R
-
-
 def test_aligned_meshes_against_ground_truth_canonical(gt):
     """The aligned meshes against the truth's head-frame meshes (placed by ``C``): mean
     vertex error over the tracked surface <= the input's own error (0: ground truth) +
@@ -234,6 +217,220 @@ def test_robust_weights_keep_the_head_still_when_the_jaw_opens():
         angles[it] = float(np.degrees(rel.magnitude()).max())
     print(f"head tilt from closed to open jaw: plain LSQ {angles[0]:.4f} deg, Huber IRLS {angles[20]:.4f} deg")
     assert angles[20] < 0.02 and angles[20] < angles[0]
+
+
+# ------------------------------------------- the jaw, decorrelated from the head motion by design
+
+#: Takes of the jaw-correlation design: per subject (seeds 10, 11, 12) three takes with head
+#: motion and one with the head still, each the bundled 8 s recording from its own start
+#: (looped), simulated at 60 fps and given to the stage at 10 fps (every 6th frame: the
+#: effective sample count of these signals is the same as at 20 fps, measured).
+SUBJECTS, MOVING_TAKES, TAKE_S, STEP = 3, 3, 8.0, 6
+
+
+class _Take:
+    """One simulated take streamed frame by frame (memory: the soft tissue's 8 spatial modes,
+    not ``(F, V, 3)``): speech from ``offset_s`` into the recording, blinks, soft tissue, and
+    head motion drawn from its own stream (``moving``: each axis a smooth sway reaching +-15
+    deg / +-20 mm, independent of the speech by construction) or none."""
+
+    def __init__(self, head, surface, speech: np.ndarray, seed: int, offset_s: float, moving: bool,
+                 seconds: float = TAKE_S):
+        from fixtures.deform import SOFT_TISSUE_MM, soft_tissue_modes, soft_tissue_signals
+        from fixtures.performance import _smooth_random, make_performance
+        from fixtures.synth import AUDIO_SR
+
+        rng = lambda k: np.random.default_rng([seed, k])  # noqa: E731
+        n = int(seconds * FPS)
+        a, m = int(offset_s * AUDIO_SR), int(np.ceil(n * AUDIO_SR / FPS))
+        wav = speech[(a + np.arange(m)) % len(speech)]
+        perf = make_performance(head.expression_names, wav, AUDIO_SR, n, FPS, rng(4), blink_interval_s=1.0)
+        ang, trans = np.zeros((n, 3)), np.zeros((n, 3))
+        if moving:
+            mr = rng(9)
+            ang = np.stack([_smooth_random(mr, n, FPS, (1.5, 4.0)) for _ in range(3)], 1)
+            ang *= np.radians(ROT_DEG) / np.abs(ang).max(axis=0)
+            trans = np.stack([_smooth_random(mr, n, FPS, (1.5, 4.0)) for _ in range(3)], 1)
+            trans *= TRANS_MM / np.abs(trans).max(axis=0)
+        self.perf = dataclasses.replace(perf, head_R=Rotation.from_rotvec(ang).as_matrix(), head_t=trans)
+        self.head, self.moving, self.max_mm = head, moving, SOFT_TISSUE_MM
+        sig, _ = soft_tissue_signals(head, self.perf, FPS)
+        self.sig = (sig * SOFT_TISSUE_MM).astype(np.float32)
+        self.modes = soft_tissue_modes(head, rng(7), surface).astype(np.float32)
+        self.jaw = self.perf.weights[:, head.expr_index("jawOpen")].astype(np.float64)
+        self.seed = seed
+
+    def soft(self, f: int) -> np.ndarray:
+        """Frame ``f`` of :func:`fixtures.deform.soft_tissue` (its per-frame saturation)."""
+        d = np.tensordot(self.sig[f], self.modes, axes=1)
+        m = float(np.linalg.norm(d[self.head.tracked_mask], axis=1).max())
+        g = self.max_mm * np.tanh(m / self.max_mm) / m if m > 0 else 1.0
+        return (d * np.float32(g)).astype(np.float32)
+
+    def world(self, f: int) -> np.ndarray:
+        v = self.head.shape(self.perf.weights[f], extra=self.soft(f)).astype(np.float64)
+        return (v @ self.perf.head_R[f].T + self.perf.head_t[f]).astype(np.float32)
+
+
+def _speech() -> np.ndarray:
+    from fixtures.assets import speech_wav
+    from fixtures.synth import AUDIO_SR, load_speech
+
+    return load_speech(speech_wav(), int(TAKE_S * AUDIO_SR), np.random.default_rng(0)).mean(1)
+
+
+@pytest.fixture(scope="module")
+def takes():
+    """Per take: ``moving``, ``jaw`` (n,), the signed pose error ``rot`` (n, 3) deg and
+    ``trans`` (n, 3) mm (``C^-1 E_f``, ``C`` the subject's mean over all its frames) on the
+    frames the stage saw.  One stage fit per subject over all its takes' frames (the stage
+    fits every frame on its own against the subject's reference; the order does not matter)."""
+    from capture_pipeline.exchange.template import default_template
+    from fixtures.deform import Surface
+    from fixtures.head import make_head
+    from stages.align import Config
+    from stages.align.fit import stable_weights
+    from stages.align.run import fit_sequence, placement_weights
+
+    tpl, cfg, speech = default_template(), Config(), _speech()
+    w0 = stable_weights(tpl, cfg.stable_sigma_mm, cfg.below_chin)
+    frames = np.arange(0, int(TAKE_S * FPS), STEP)
+    out = []
+    for s in range(SUBJECTS):
+        head = make_head(np.random.default_rng([10 + s, 1]))
+        surface = Surface(head)
+        tk = [_Take(head, surface, speech, 1000 * s + k, (2.9 * k + 1.3 * s) % TAKE_S, k < MOVING_TAKES)
+              for k in range(MOVING_TAKES + 1)]
+        idx = [(k, f) for k in range(len(tk)) for f in frames]
+        fit = fit_sequence(lambda i: tk[idx[i][0]].world(idx[i][1]), tpl.vertices, w0, cfg, len(idx),
+                           w_place=placement_weights(tpl))
+        Rh = np.transpose(fit["R"], (0, 2, 1))                      # the stage's pose, canonical -> world
+        th = -np.einsum("fij,fj->fi", Rh, fit["t"])
+        G_R = np.concatenate([t.perf.head_R[frames] for t in tk])
+        G_t = np.concatenate([t.perf.head_t[frames] for t in tk])
+        RE = Rotation.from_matrix(np.einsum("fji,fjk->fik", Rh, G_R))
+        tE = np.einsum("fji,fj->fi", Rh, G_t - th)
+        C = RE.mean()
+        rot = np.degrees((C.inv() * RE).as_rotvec())
+        trans = C.inv().apply(tE - tE.mean(axis=0))
+        for k, t in enumerate(tk):
+            sl = slice(k * len(frames), (k + 1) * len(frames))
+            out.append({"subject": 10 + s, "moving": t.moving, "jaw": t.jaw[frames], "rot": rot[sl],
+                        "trans": trans[sl]})
+    return out
+
+
+def _chance_sd(x: np.ndarray, y: np.ndarray) -> float:
+    """Standard deviation of Pearson's r between two *independent* stationary series of these
+    autocorrelations (Bartlett, "Some aspects of the time-correlation problem in regard to
+    tests of significance", J. R. Statist. Soc. 98(3), 1935):
+    ``var r ~ (1/N) sum_|k|<L (1 - |k|/N) rho_x(k) rho_y(k)``, the sample autocorrelations
+    summed to lag ``L = N/4``; ``1 / var`` is the effective number of independent samples."""
+    N, L = len(x), len(x) // 4
+
+    def acf(z):
+        z = z - z.mean()
+        return np.array([(z[:N - k] * z[k:]).sum() for k in range(L + 1)]) / (z * z).sum()
+
+    k = np.arange(1, L + 1)
+    a = acf(x) * acf(y)
+    return float(np.sqrt((a[0] + 2 * ((1 - k / N) * a[1:]).sum()) / N))
+
+
+def _signals(t: dict) -> dict[str, np.ndarray]:
+    """The issue's measures (angle, translation length) and the six signed components."""
+    out = {"angle": np.linalg.norm(t["rot"], axis=1), "translation": np.linalg.norm(t["trans"], axis=1)}
+    out.update({f"r{a}": t["rot"][:, i] for i, a in enumerate("xyz")})
+    out.update({f"t{a}": t["trans"][:, i] for i, a in enumerate("xyz")})
+    return out
+
+
+def _pooled(sel: list[dict]) -> dict[str, tuple]:
+    """Per measure: per-take r and chance sd, the pooled r (frame-weighted mean of the takes'
+    r) with its chance sd ``sqrt(sum N^2 var) / sum N``, and the pooled least-squares slope
+    on the jaw-open weight (per unit of jawOpen; each take's means removed)."""
+    res = {}
+    for name in _signals(sel[0]):
+        e = [_signals(t)[name] for t in sel]
+        j = [t["jaw"] for t in sel]
+        n = np.array([len(x) for x in e], np.float64)
+        r = np.array([np.corrcoef(a, b)[0, 1] for a, b in zip(e, j)])
+        sd = np.array([_chance_sd(a, b) for a, b in zip(e, j)])
+        E = np.concatenate([a - a.mean() for a in e])
+        J = np.concatenate([b - b.mean() for b in j])
+        res[name] = (r, sd, float((n * r).sum() / n.sum()), float(np.sqrt((n ** 2 * sd ** 2).sum()) / n.sum()),
+                     float((E * J).sum() / (J * J).sum()))
+    return res
+
+
+def _print(title: str, res: dict, span: float) -> None:
+    print(title)
+    for name, (r, sd, rp, sdp, slope) in res.items():
+        unit = "deg" if name.startswith(("a", "r")) else "mm"
+        print(f"  {name:11s} r per take {np.array2string(r, precision=2, sign='+')} (chance sd "
+              f"{sd.min():.2f}-{sd.max():.2f}); pooled r {rp:+.3f}, chance sd {sdp:.3f}; slope "
+              f"{slope:+.1e} {unit} per unit jawOpen, x jaw range {slope * span:+.1e} {unit}")
+
+
+def test_pose_error_uncorrelated_with_jaw_over_independent_takes(takes):
+    """Issue 13's |corr(pose error, jawOpen)| < 0.2, on a design where it means something:
+    9 takes (3 subjects x 3, 72 s) whose head motion (+-15 deg, +-20 mm) is drawn
+    independently of the speech, so the head-driven soft tissue that dominates the error
+    (docs/align.md) can only correlate with the jaw by chance, and that chance is derived:
+    the pooled r's chance standard deviation (Bartlett's formula from the signals' own
+    autocorrelations) must be <= 0.2 / 3, so |r| >= 0.2 would be a 3-sigma effect, not a
+    take's luck (one 3 s take: chance sd ~0.2).  Checked: the pose error's angle and
+    translation length have pooled |r| < 0.2; and for every signed component the part the
+    jaw explains (pooled slope x the jaw's range) is <= a tenth of the issue's bound."""
+    sel = [t for t in takes if t["moving"]]
+    span = float(np.ptp(np.concatenate([t["jaw"] for t in sel])))
+    assert len(sel) == SUBJECTS * MOVING_TAKES and span > 0.4
+    res = _pooled(sel)
+    _print(f"head moving, {len(sel)} takes ({len(sel) * TAKE_S:.0f} s), jaw range {span:.2f}:", res, span)
+    for name in ("angle", "translation"):
+        _, _, rp, sdp, _ = res[name]
+        assert sdp <= JAW_R / 3, (name, sdp)
+        assert abs(rp) < JAW_R, (name, rp)
+    for name, (_, _, _, _, slope) in res.items():
+        if name not in ("angle", "translation"):
+            assert abs(slope) * span <= 0.1 * (POSE_DEG if name[0] == "r" else POSE_MM), (name, slope)
+
+
+def test_pose_error_caused_by_the_face_alone(takes):
+    """Speech, blinks and soft tissue with the head held still (one take per subject): the
+    stage's pose error is then caused by the face alone.  It must stay within a tenth of the
+    issue's bounds in every frame (0.005 deg, 0.01 mm), and the part the jaw explains (pooled
+    slope x the jaw's range, signed components) within a hundredth: the budget left for the
+    tracker's own error is the issue's, not eaten by the expressions."""
+    sel = [t for t in takes if not t["moving"]]
+    span = float(np.ptp(np.concatenate([t["jaw"] for t in sel])))
+    assert len(sel) == SUBJECTS and span > 0.4
+    ang = np.concatenate([_signals(t)["angle"] for t in sel])
+    dt = np.concatenate([_signals(t)["translation"] for t in sel])
+    print(f"head still: pose error mean {ang.mean():.6f} deg (max {ang.max():.6f}), {dt.mean():.6f} mm "
+          f"(max {dt.max():.6f})")
+    res = _pooled(sel)
+    _print(f"head still, {len(sel)} takes, jaw range {span:.2f}:", res, span)
+    assert ang.max() <= 0.1 * POSE_DEG and dt.max() <= 0.1 * POSE_MM
+    for name, (_, _, _, _, slope) in res.items():
+        if name not in ("angle", "translation"):
+            assert abs(slope) * span <= 0.01 * (POSE_DEG if name[0] == "r" else POSE_MM), (name, slope)
+
+
+def test_streamed_takes_are_the_simulators_soft_tissue():
+    """The streamed soft tissue of a take is :func:`fixtures.deform.soft_tissue`'s (same
+    modes, same per-frame saturation) to float32 rounding, so the takes above are the
+    simulator's ground truth."""
+    from fixtures.deform import Surface, soft_tissue
+    from fixtures.head import make_head
+
+    head = make_head(np.random.default_rng([10, 1]))
+    surface = Surface(head)
+    tk = _Take(head, surface, _speech(), 0, 0.0, True, seconds=1.0)
+    ref = soft_tissue(head, tk.perf, FPS, np.random.default_rng([0, 7]), surface=surface)
+    fr = range(0, len(ref), 5)
+    assert np.abs(ref).max() > 0.3
+    assert max(np.abs(tk.soft(f) - ref[f]).max() for f in fr) < 1e-6
 
 
 # ---------------------------------------------------------------- through the store
