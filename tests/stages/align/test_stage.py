@@ -14,6 +14,10 @@ must be one constant ``C`` for the whole sequence: the placement of this subject
 the template's frame (its shape is not the template's, so ``C`` is not the identity; it is
 reported).  The error of frame ``f`` is ``C^-1 E_f`` (rotation angle, translation length)
 with ``C`` the mean over frames.
+
+Jaw correlation (issue 13's |r| < 0.2): on takes designed for it (``takes``: 3 subjects x 3
+takes of 8 s with head motion drawn independently of the speech, plus one still take each),
+with the chance level derived from the signals' autocorrelations (docs/align.md).
 """
 
 from __future__ import annotations
@@ -379,7 +383,9 @@ def test_pose_error_uncorrelated_with_jaw_over_independent_takes(takes):
     (docs/align.md) can only correlate with the jaw by chance, and that chance is derived:
     the pooled r's chance standard deviation (Bartlett's formula from the signals' own
     autocorrelations) must be <= 0.2 / 3, so |r| >= 0.2 would be a 3-sigma effect, not a
-    take's luck (one 3 s take: chance sd ~0.2).  Checked: the pose error's angle and
+    take's luck (one 3 s take: chance sd 0.2-0.3), and the derived per-take chance level must
+    agree within 25 % with the spread of r over truly independent pairs (each take's error
+    against the other takes' jaw tracks).  Checked: the pose error's angle and
     translation length have pooled |r| < 0.2; and for every signed component the part the
     jaw explains (pooled slope x the jaw's range) is <= a tenth of the issue's bound."""
     sel = [t for t in takes if t["moving"]]
@@ -388,7 +394,13 @@ def test_pose_error_uncorrelated_with_jaw_over_independent_takes(takes):
     res = _pooled(sel)
     _print(f"head moving, {len(sel)} takes ({len(sel) * TAKE_S:.0f} s), jaw range {span:.2f}:", res, span)
     for name in ("angle", "translation"):
-        _, _, rp, sdp, _ = res[name]
+        _, sd, rp, sdp, _ = res[name]
+        # the derived chance level against an empirical one: each take's error paired with the
+        # other takes' jaw tracks (other speech, so truly independent pairs), 72 pairs
+        null = np.array([np.corrcoef(_signals(a)[name], b["jaw"])[0, 1]
+                         for a in sel for b in sel if b is not a])
+        print(f"  {name}: chance sd per take, Bartlett mean {sd.mean():.3f}, empirical null {null.std():.3f}")
+        assert 0.75 <= null.std() / sd.mean() <= 1.25
         assert sdp <= JAW_R / 3, (name, sdp)
         assert abs(rp) < JAW_R, (name, rp)
     for name, (_, _, _, _, slope) in res.items():
