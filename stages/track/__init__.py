@@ -50,7 +50,7 @@ from capture_pipeline.errors import StageError
 from capture_pipeline.thresholds import CHUNK_FRAMES, TRACK_DIVERGENCE_MIN_FRAMES, TRACK_DIVERGENCE_RATIO
 
 #: Part of every action key.
-VERSION = "2"
+VERSION = "3"
 
 
 class TrackDivergence(StageError):

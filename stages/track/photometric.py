@@ -7,7 +7,7 @@ scale-free, region-weighted regularisers against the previous frame.
 and the mouth socket, stays where the previous frame put it and only occludes):
 
     E(x) = sum_v p_v sum_c w_cv rho(|g_c * I_c(pi_c(x_v)) - a_v|)                  (data)
-         + lambda_L / l^2 sum_v r_v |(L (x - x_prev))_v|^2                          (rigidity)
+         + lambda_L / l^2 sum_v r_v |(L (x - (R x_prev + t)))_v|^2                  (rigidity)
          + lambda_E sum_(ij) r_ij ((|x_i - x_j| - l_ij) / l_ij)^2                    (isometry)
 
 - ``I_c`` the view's linear RGB image at the current pyramid level, sampled bilinearly at
@@ -30,7 +30,12 @@ and the mouth socket, stays where the previous frame put it and only occludes):
   norm: shading changes and occlusion errors do not pull the mesh;
 - ``L`` libigl's cotangent Laplacian of the tracked sub-mesh at the previous frame
   (:func:`capture_pipeline.geometry.mesh.cotmatrix`; dimensionless weights) acting on the
-  displacement from the previous frame, ``l`` the mean edge length: the term penalises
+  displacement from the previous frame carried by the frame's rigid motion ``(R, t)`` (the
+  least-squares rigid fit of the previous tracked vertices to the start after the rigid
+  steps, :func:`stages.track.register.umeyama`): ``L`` of a rotated surface is not ``L``
+  of the surface, so against the unmoved previous frame the term resisted every rotation
+  (on a +-15 deg sway the head fell behind by 4 % of its rotation, 0.84 deg after 21 deg);
+  ``l`` the mean edge length: the term penalises
   non-smooth motion (Laplacian / rigidity over the one-rings, O. Sorkine et al., "Laplacian
   surface editing", SGP 2004) and, being divided by ``l^2``, is the same for a mesh in mm
   or in m; the isometry term keeps edge lengths ``l_ij`` of the previous frame, relatively;
@@ -73,6 +78,7 @@ frame and the cameras.  No random choices are made here.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -103,7 +109,10 @@ class PhotometricConfig:
     ``levels``: ``(pyramid level, Gauss-Newton iterations)`` coarse to fine;
     ``rigid_iterations``: Gauss-Newton steps of one rigid motion of all tracked vertices
     (the data term only) before the free-vertex steps of the first level: the head's motion
-    reaches the weakly textured skin, where the free steps alone would leave it behind;
+    reaches the weakly textured skin, where the free steps alone would leave it behind (on
+    a +-15 deg sway, 24 frames reaching 21 deg, the head's rotation relative to frame 0 fell
+    behind by 0.44 deg on average with 2 steps, 0.105 deg with 8, 0.110 with 16; weighting
+    the stable regions up in these steps made it 0.167 deg and the lips' motion worse);
     ``temporal_weight``: share of the previous frame's appearance in the target
     (:func:`refine`'s ``previous_images``);
     ``huber``: Huber threshold on the RGB residual's norm (linear RGB, 1 = white);
@@ -113,10 +122,12 @@ class PhotometricConfig:
     ``cg_iterations``: conjugate-gradient iterations per step;
     ``visibility_scale``: depth-buffer resolution relative to the images;
     ``edge_fade_px``, ``min_cos``: visibility weight fades (capture pixels; cosine);
-    ``min_cameras``, ``min_view_fraction``: the bad-input rule."""
+    ``min_cameras``, ``min_view_fraction``: the bad-input rule; ``rigid_anchor``: the
+    rigidity holds the motion against the previous frame moved by the frame's rigid motion
+    (module docstring; False: the unmoved previous frame)."""
 
     levels: tuple[tuple[int, int], ...] = ((1, 24), (0, 4))
-    rigid_iterations: int = 2
+    rigid_iterations: int = 8
     temporal_weight: float = 0.8
     huber: float = 0.05
     rigidity: float = 1e-1
@@ -129,6 +140,7 @@ class PhotometricConfig:
     min_cos: float = 0.15
     min_cameras: int = 3
     min_view_fraction: float = 0.05
+    rigid_anchor: bool = True
     rigidity_regions: tuple[tuple[str, float], ...] = RIGIDITY_REGIONS
     photometric_regions: tuple[tuple[str, float], ...] = PHOTOMETRIC_REGIONS
 
@@ -791,6 +803,12 @@ def refine(start: np.ndarray, reference: Reference, images: Sequence[np.ndarray]
                 obj.solve_gains()
                 if callback is not None:
                     callback(level, 0, float(obj.energy_v.sum()), X)
+            if config.rigid_anchor:
+                from stages.track.register import umeyama
+
+                _, Rk, tk = umeyama(reg.prev, X, with_scale=False)
+                reg = dataclasses.replace(reg, prev=reg.prev @ Rk.T + tk)
+                obj.reg = reg
         for _ in range(n_iter):
             E, g = obj(X)
             history.append(E)
