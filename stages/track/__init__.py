@@ -50,7 +50,7 @@ from capture_pipeline.errors import StageError
 from capture_pipeline.thresholds import CHUNK_FRAMES, TRACK_DIVERGENCE_MIN_FRAMES, TRACK_DIVERGENCE_RATIO
 
 #: Part of every action key.
-VERSION = "3"
+VERSION = "4"
 
 
 class TrackDivergence(StageError):
@@ -78,6 +78,16 @@ class Config:
                                             "target colour (the rest: frame A's, the anchor)")
     rigidity: float = field_doc(0.1, "cotangent-Laplacian rigidity against the previous frame")
     isometry: float = field_doc(0.02, "relative edge-length term against the previous frame")
+    prior_weight: float = field_doc(0.03, "pull of the prior regions' vertices towards frame A's "
+                                          "mesh moved by the template's expressions and a rigid "
+                                          "motion fitted to the flow-initialised frame (0: none); "
+                                          "on the speech capture's 30 frames the lips' motion p95 "
+                                          "1.88 -> 1.23 mm, the eyelids' on blink frames 1.95 -> "
+                                          "1.15 mm; over the whole tracked surface it biased the "
+                                          "rest (0.39 -> 0.96 mm mean from the true frame A)")
+    prior_regions: tuple = field_doc(("lips", "eyelid_L", "eyelid_R"),
+                                     "regions the prior pulls: those few views see, whose motion "
+                                     "outruns the flow")
     silhouette_iterations: int = field_doc(15, "Gauss-Newton iterations fitting frame A's pose, "
                                                "identity and expressions to the views' silhouettes "
                                                "after the landmark registration (0: none); measured "

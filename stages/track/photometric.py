@@ -9,6 +9,7 @@ and the mouth socket, stays where the previous frame put it and only occludes):
     E(x) = sum_v p_v sum_c w_cv rho(|g_c * I_c(pi_c(x_v)) - a_v|)                  (data)
          + lambda_L / l^2 sum_v r_v |(L (x - (R x_prev + t)))_v|^2                  (rigidity)
          + lambda_E sum_(ij) r_ij ((|x_i - x_j| - l_ij) / l_ij)^2                    (isometry)
+         + 1 / l^2 sum_v mu_v |x_v - m_v|^2                                          (prior)
 
 - ``I_c`` the view's linear RGB image at the current pyramid level, sampled bilinearly at
   the vertex's projection ``pi_c`` (:func:`capture_pipeline.geometry.camera.pinhole_pixels`,
@@ -39,6 +40,11 @@ and the mouth socket, stays where the previous frame put it and only occludes):
   non-smooth motion (Laplacian / rigidity over the one-rings, O. Sorkine et al., "Laplacian
   surface editing", SGP 2004) and, being divided by ``l^2``, is the same for a mesh in mm
   or in m; the isometry term keeps edge lengths ``l_ij`` of the previous frame, relatively;
+- ``m_v`` a model prediction of the frame and ``mu_v`` its weight per vertex
+  (:func:`refine`'s ``prior`` and ``prior_weight``; the track stage predicts the lips and
+  eyelids from the template's expressions, :func:`stages.track.run.model_prediction`):
+  an absolute pull where the data term is weak, which the Laplacian (a pull on shape only)
+  is not;
 - ``p_v``, ``r_v`` region weights (:func:`region_weights`): rigidity strongest on the
   eyelids (seen by few views, where the issue's p99 came from), lighter on the lips (see
   :data:`RIGIDITY_REGIONS`), the inner mouth's data term down-weighted.
@@ -742,7 +748,8 @@ def refine(start: np.ndarray, reference: Reference, images: Sequence[np.ndarray]
            faces: np.ndarray, tracked: np.ndarray, weights: tuple[np.ndarray, np.ndarray] | None = None,
            frame: int = 0, config: PhotometricConfig = PhotometricConfig(), callback=None,
            previous: np.ndarray | None = None, previous_images: Sequence[np.ndarray] | None = None,
-           anchor: np.ndarray | None = None) -> RefineResult:
+           anchor: np.ndarray | None = None, prior: np.ndarray | None = None,
+           prior_weight=0.0) -> RefineResult:
     """Refine the tracked vertices of frame ``frame`` from ``start (V, 3)`` (the previous
     frame's mesh) against ``reference`` in ``images`` (module docstring).  ``weights``:
     :func:`region_weights` ``(p, r)``; all ones when None.  ``previous (V, 3)``: the
@@ -756,7 +763,9 @@ def refine(start: np.ndarray, reference: Reference, images: Sequence[np.ndarray]
     ``callback(level, iteration, energy, X (T, 3))`` after each step (iteration 0: the
     rigid steps; QA, tests).  ``anchor (V, 3)``: the mesh the regularisers hold the motion
     against instead of ``previous`` (the track stage passes the previous mesh with the
-    blink-initialised eyelids, so the rigidity does not pull the lids back)."""
+    blink-initialised eyelids, so the rigidity does not pull the lids back).  ``prior (V,
+    3)`` and ``prior_weight`` (a scalar or ``(T,)`` per tracked vertex): the prior term of
+    the module docstring (none when ``prior`` is None)."""
     _check_inputs(images, cameras, frame)
     if previous_images is not None:
         _check_inputs(previous_images, cameras, frame - 1)
@@ -766,6 +775,8 @@ def refine(start: np.ndarray, reference: Reference, images: Sequence[np.ndarray]
     pw, rw = weights if weights is not None else (np.ones(T), np.ones(T))
     base = anchor if anchor is not None else (full if previous is None else previous)
     reg = Regulariser.build(base, faces, tracked, rw, config)
+    reg_ell2 = float(np.mean(reg.rest)) ** 2
+    P_t = None if prior is None else np.asarray(prior, np.float64)[tracked]
     X = full[tracked].copy()
     history = []
     it = 0
@@ -815,6 +826,11 @@ def refine(start: np.ndarray, reference: Reference, images: Sequence[np.ndarray]
             Hd = obj.hess_v
             u = obj._u
             damp = config.damping * Hd[:, np.arange(3), np.arange(3)]
+            if prior is not None:
+                mu = 2.0 * np.broadcast_to(np.asarray(prior_weight, np.float64), (len(X),)) / reg_ell2
+                g = g + mu[:, None] * (X - P_t)
+                Hd = Hd.copy()
+                Hd[:, np.arange(3), np.arange(3)] += mu[:, None]
             blocks = Hd + reg.diag_blocks(u)
             blocks[:, np.arange(3), np.arange(3)] += damp + 1e-9
             Minv = np.linalg.inv(blocks)

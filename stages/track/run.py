@@ -275,6 +275,7 @@ class State:
     eyes: np.ndarray          # (2, N, 3) head-frame points on the eye openings
     open_ref: np.ndarray      # (C, 2, N, 3) photometric references, NaN until seen
     closed_ref: np.ndarray
+    expressions: np.ndarray   # (E,) frame A's expression weights (the model prior's origin)
 
     def npz(self) -> bytes:
         buf = io.BytesIO()
@@ -288,6 +289,25 @@ class State:
             kw = {f.name: d[f.name] for f in dataclasses.fields(State)}
         kw["last_frame"] = int(kw["last_frame"])
         return State(**kw)
+
+
+def model_prediction(start: np.ndarray, st: State, tpl: Template, tracked: np.ndarray, stable: np.ndarray,
+                     EXt: np.ndarray, Lc: np.ndarray) -> np.ndarray:
+    """``(V, 3)``: frame A's mesh moved by the template's expressions and a rigid motion
+    fitted to ``start`` (the flow-initialised frame): the pose from the stable regions, then
+    the bounded least-squares expression weights ``e`` in [0, 1] of ``rest + X (e - e_A)``
+    against ``start`` in the head frame."""
+    from scipy.linalg import solve_triangular
+    from scipy.optimize import lsq_linear
+
+    pose = head_pose(st.rest, start, stable)
+    R, t = pose[:, :3], pose[:, 3]
+    Sh = (start - t) @ R
+    b = (Sh - st.rest)[tracked].ravel() + EXt @ st.expressions
+    rhs = solve_triangular(Lc, EXt.T @ b, lower=True)
+    e = lsq_linear(Lc.T, rhs, bounds=(0.0, 1.0)).x
+    D = np.tensordot(e - st.expressions, np.asarray(tpl.expression_deltas, np.float64), 1)
+    return (st.rest + D) @ R.T + t
 
 
 def head_pose(rest: np.ndarray, V: np.ndarray, stable: np.ndarray) -> np.ndarray:
@@ -343,7 +363,8 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         ref_samples = ph.visibility_samples(V0, tpl.faces, tracked, cams, pc)
         eyes = eye_points(tpl, rest)
         nan = np.full((len(cams), 2) + eyes.shape[1:], np.nan, np.float32)
-        st = State(V0, f, V0, closure, np.zeros(0), rest, raw, np.zeros(2), eyes, nan, nan.copy())
+        st = State(V0, f, V0, closure, np.zeros(0), rest, raw, np.zeros(2), eyes, nan, nan.copy(),
+                   np.asarray(reg.expressions, np.float64))
         pose0 = head_pose(rest, V0, stable)
         w0 = photometric_closure(lin, cams, pose0, eyes, st, raw[0])
         st.weight = np.where(np.isfinite(w0), w0, closure[0])
@@ -360,6 +381,13 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             raise InputError(f"track: chunk from frame {frames.start} got the state of frame {st.last_frame}")
         todo = frames
     reference = ph.reference_appearance(imgs(a), cams, st.reference, tpl.faces, tracked, a, pc)
+    soft = np.zeros(tpl.n_vertices, bool)
+    for name in cfg.prior_regions:
+        if name in tpl.region_names:
+            soft |= tpl.region_mask(name)
+    prior_w = cfg.prior_weight * soft[tracked]
+    EXt = np.asarray(tpl.expression_deltas, np.float64)[:, tracked].reshape(len(tpl.expression_deltas), -1).T
+    Lc = np.linalg.cholesky(EXt.T @ EXt + 1e-6 * np.eye(EXt.shape[1]))
     prev = st.last
     pose_prev = head_pose(st.rest, prev, stable)
     residuals = list(st.residuals)
@@ -382,9 +410,12 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             anchor = prev.copy()
             anchor[blink_zone] += move[blink_zone]
         st.weight = w
+        prior = None
+        if cfg.prior_weight > 0:
+            prior = model_prediction(start, st, tpl, tracked, stable, EXt, Lc)
         t1 = time.perf_counter()
         res = ph.refine(start, reference, cur, cams, tpl.faces, tracked, weights, f, config=pc, previous=prev,
-                        previous_images=prev_imgs, anchor=anchor)
+                        previous_images=prev_imgs, anchor=anchor, prior=prior, prior_weight=prior_w)
         t2 = time.perf_counter()
         t_phase["flow"] += t1 - t0
         t_phase["optimise"] += t2 - t1
