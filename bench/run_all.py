@@ -7,7 +7,8 @@ import sys
 import traceback
 
 MODULES = ["bench.bench_engine", "bench.bench_synth", "bench.bench_calib", "bench.bench_texture",
-           "bench.bench_blend", "bench.bench_subject", "bench.bench_track", "bench.bench_shards"]
+           "bench.bench_blend", "bench.bench_subject", "bench.bench_track", "bench.bench_track_drift",
+           "bench.bench_shards"]
 
 
 def main() -> int:

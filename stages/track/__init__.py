@@ -21,7 +21,10 @@ simulator's ``gt/tracking.npz``), read by the QA alone (error per frame, heat ma
 2. every later frame from the previous one: **blink initialisation** (the template's
    ``eyeBlink_L/R`` deltas, posed with the previous frame's head rotation, moved by the
    change of the closure weight), DIS optical flow elsewhere (:mod:`stages.track.flow`),
-   then the free-vertex photometric refinement (:func:`stages.track.photometric.refine`);
+   the model prior of the lips and eyelids (:func:`stages.track.run.model_prediction`: frame
+   A's mesh moved by the template's expressions fitted to that start), then the free-vertex
+   photometric refinement (:func:`stages.track.photometric.refine`: rigid steps, then all
+   vertices, the rigidity carried by the frame's rigid motion);
    a frame whose residual jumps (``divergence_ratio``) stops the run (:class:`TrackDivergence`).
 
 Chunks carry their state (``Chunked(carry=True)``): chunk k starts from chunk k-1's last
