@@ -32,8 +32,7 @@ WINDOW = 60
 
 
 def main() -> None:
-    from capture_pipeline.engine.events import EventLog
-    from capture_pipeline.engine.standalone import run_standalone
+    from bench.bench_track import _track
     from capture_pipeline.engine.testing import run_stage
     from capture_pipeline.schemas.mesh_sequence import MeshSequence
     from capture_pipeline.store import Store
@@ -46,16 +45,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-track-drift-") as tmp:
         store = Store(str(Path(tmp) / "store"))
         run_stage("ingest", {"capture": root / "capture"}, store)       # outside the timings
-        t0 = time.perf_counter()
-        view, runner = run_standalone("track", {"capture": root / "capture", "rig_dir": root / "gt" / "rig.json"},
-                                      store=store, overrides={"track": {"chunk_frames": WINDOW}},
-                                      events=EventLog(None))
-        wall = time.perf_counter() - t0
-        phases: dict[str, float] = {}
-        for e in runner.events.events:
-            if e["event"] == "chunk_done" and e["node"].endswith("/track"):
-                for k, v in (e.get("timings") or {}).items():
-                    phases[k] = phases.get(k, 0.0) + float(v)
+        view, wall, phases = _track(root, store, {"chunk_frames": WINDOW})
         ms = MeshSequence(view)
         V = np.stack([ms.vertices(f) for f in range(ms.n_frames)]).astype(np.float64)
         peak = peak_rss_mib()
