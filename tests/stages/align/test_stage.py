@@ -266,10 +266,10 @@ class _Take:
 
     def soft(self, f: int) -> np.ndarray:
         """Frame ``f`` of :func:`fixtures.deform.soft_tissue` (its per-frame saturation)."""
+        from fixtures.deform import saturate_frames
+
         d = np.tensordot(self.sig[f], self.modes, axes=1)
-        m = float(np.linalg.norm(d[self.head.tracked_mask], axis=1).max())
-        g = self.max_mm * np.tanh(m / self.max_mm) / m if m > 0 else 1.0
-        return (d * np.float32(g)).astype(np.float32)
+        return saturate_frames(d[None], self.head.tracked_mask, self.max_mm)[0]
 
     def world(self, f: int) -> np.ndarray:
         v = self.head.shape(self.perf.weights[f], extra=self.soft(f)).astype(np.float64)
