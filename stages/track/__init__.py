@@ -53,7 +53,7 @@ from capture_pipeline.errors import StageError
 from capture_pipeline.thresholds import CHUNK_FRAMES, TRACK_DIVERGENCE_MIN_FRAMES, TRACK_DIVERGENCE_RATIO
 
 #: Part of every action key.
-VERSION = "4"
+VERSION = "5"
 
 
 class TrackDivergence(StageError):

@@ -291,8 +291,25 @@ class State:
         return State(**kw)
 
 
-def model_prediction(start: np.ndarray, st: State, tpl: Template, tracked: np.ndarray, stable: np.ndarray,
-                     EXt: np.ndarray, Lc: np.ndarray) -> np.ndarray:
+@dataclass(frozen=True)
+class ExpressionModel:
+    """The template's expressions as the model prior fits them, made once per chunk:
+    ``deltas (E, V, 3)`` float64, ``tracked (3T, E)`` their tracked rows, ``chol (E, E)`` the
+    Cholesky factor of ``tracked^T tracked`` (the bounded fit's normal equations)."""
+
+    deltas: np.ndarray
+    tracked: np.ndarray
+    chol: np.ndarray
+
+    @staticmethod
+    def of(tpl: Template, tracked: np.ndarray) -> ExpressionModel:
+        D = np.asarray(tpl.expression_deltas, np.float64)
+        A = D[:, tracked].reshape(len(D), -1).T
+        return ExpressionModel(D, A, np.linalg.cholesky(A.T @ A + 1e-6 * np.eye(A.shape[1])))
+
+
+def model_prediction(start: np.ndarray, st: State, model: ExpressionModel, tracked: np.ndarray,
+                     stable: np.ndarray) -> np.ndarray:
     """``(V, 3)``: frame A's mesh moved by the template's expressions and a rigid motion
     fitted to ``start`` (the flow-initialised frame): the pose from the stable regions, then
     the bounded least-squares expression weights ``e`` in [0, 1] of ``rest + X (e - e_A)``
@@ -303,11 +320,10 @@ def model_prediction(start: np.ndarray, st: State, tpl: Template, tracked: np.nd
     pose = head_pose(st.rest, start, stable)
     R, t = pose[:, :3], pose[:, 3]
     Sh = (start - t) @ R
-    b = (Sh - st.rest)[tracked].ravel() + EXt @ st.expressions
-    rhs = solve_triangular(Lc, EXt.T @ b, lower=True)
-    e = lsq_linear(Lc.T, rhs, bounds=(0.0, 1.0)).x
-    D = np.tensordot(e - st.expressions, np.asarray(tpl.expression_deltas, np.float64), 1)
-    return (st.rest + D) @ R.T + t
+    b = (Sh - st.rest)[tracked].ravel() + model.tracked @ st.expressions
+    rhs = solve_triangular(model.chol, model.tracked.T @ b, lower=True)
+    e = lsq_linear(model.chol.T, rhs, bounds=(0.0, 1.0)).x
+    return (st.rest + np.tensordot(e - st.expressions, model.deltas, 1)) @ R.T + t
 
 
 def head_pose(rest: np.ndarray, V: np.ndarray, stable: np.ndarray) -> np.ndarray:
@@ -350,13 +366,13 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         f = frames.start
         lin = imgs(f)
         reg = register_frame({c.id: imgs.raw8(c.id, f) for c in cams}, {c.id: c for c in cams}, tpl, frame=f)
-        Rh, th = reg.R, reg.t
+        Rh, th, e_a = reg.R, reg.t, reg.expressions
         V0 = reg.vertices.astype(np.float64)
         if cfg.silhouette_iterations:
             sil = fit_silhouettes(tpl, cams, lin, reg.R, reg.t, reg.identity, reg.expressions,
                                   SilhouetteConfig(iterations=cfg.silhouette_iterations,
                                                    fit_expressions=cfg.silhouette_expressions))
-            Rh, th, V0 = sil.R, sil.t, sil.vertices
+            Rh, th, V0, e_a = sil.R, sil.t, sil.vertices, sil.expressions
         V0, _ = refine_reference(V0, lin, cams, tpl, weights, f, cfg)
         raw, closure = measure_closure(imgs, cams, Rh, th, a, b)
         rest = (V0 - th) @ Rh
@@ -364,7 +380,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
         eyes = eye_points(tpl, rest)
         nan = np.full((len(cams), 2) + eyes.shape[1:], np.nan, np.float32)
         st = State(V0, f, V0, closure, np.zeros(0), rest, raw, np.zeros(2), eyes, nan, nan.copy(),
-                   np.asarray(reg.expressions, np.float64))
+                   np.asarray(e_a, np.float64))
         pose0 = head_pose(rest, V0, stable)
         w0 = photometric_closure(lin, cams, pose0, eyes, st, raw[0])
         st.weight = np.where(np.isfinite(w0), w0, closure[0])
@@ -381,13 +397,12 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             raise InputError(f"track: chunk from frame {frames.start} got the state of frame {st.last_frame}")
         todo = frames
     reference = ph.reference_appearance(imgs(a), cams, st.reference, tpl.faces, tracked, a, pc)
-    soft = np.zeros(tpl.n_vertices, bool)
+    pulled = np.zeros(tpl.n_vertices, bool)
     for name in cfg.prior_regions:
         if name in tpl.region_names:
-            soft |= tpl.region_mask(name)
-    prior_w = cfg.prior_weight * soft[tracked]
-    EXt = np.asarray(tpl.expression_deltas, np.float64)[:, tracked].reshape(len(tpl.expression_deltas), -1).T
-    Lc = np.linalg.cholesky(EXt.T @ EXt + 1e-6 * np.eye(EXt.shape[1]))
+            pulled |= tpl.region_mask(name)
+    prior_w = cfg.prior_weight * pulled[tracked]
+    expr_model = ExpressionModel.of(tpl, tracked) if prior_w.any() else None
     prev = st.last
     pose_prev = head_pose(st.rest, prev, stable)
     residuals = list(st.residuals)
@@ -410,9 +425,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             anchor = prev.copy()
             anchor[blink_zone] += move[blink_zone]
         st.weight = w
-        prior = None
-        if cfg.prior_weight > 0:
-            prior = model_prediction(start, st, tpl, tracked, stable, EXt, Lc)
+        prior = None if expr_model is None else model_prediction(start, st, expr_model, tracked, stable)
         t1 = time.perf_counter()
         res = ph.refine(start, reference, cur, cams, tpl.faces, tracked, weights, f, config=pc, previous=prev,
                         previous_images=prev_imgs, anchor=anchor, prior=prior, prior_weight=prior_w)
