@@ -17,6 +17,8 @@ exact 42.32 -> 42.31 dB, 1.48x -> 1.48x; noise 39.71 -> 39.59 dB, 1.46x -> 1.44x
 bound holds with and without it: the simulator's halos are small.  The 2 dB bound does not
 hold (-2.7 and -9.0 dB): a surface 1.5-3 mm off misregisters every view that is not
 frontal by 1-2 texels, whatever the blend (one view only: 33.2 dB on the pushed mesh).
+Per-view registration by optical flow in texture space, tried and measured (docs/texture.md,
+"Views that disagree"), does not close it either, even against the ground truth.
 """
 
 from __future__ import annotations
