@@ -258,6 +258,12 @@ def detect_session(folder, session: dict, config: Config, failed: dict | None = 
             failed[cam] = why
             continue
         jobs += [(ci, cam, pose, rel) for pose, rel in sorted(files.items())]
+    w = session.get("world")
+    if w is not None and jobs and not any(j[2] == w["board_pose"] for j in jobs):
+        # before detecting anything: world_transform would say so only after the solve
+        k = w["board_pose"]
+        raise InputError(f"session.json world.board_pose: pose {k} has no image in any camera (no "
+                         f"charuco/<camera>/{k:06d}.* in {folder.location}); the world frame cannot be tied to it")
 
     def load(rel, cam):
         img = _decode(folder, rel, cam)

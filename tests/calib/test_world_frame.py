@@ -63,8 +63,10 @@ def test_calibrated_rig_is_in_the_ground_truth_world_frame(data):
     assert r.metrics["detection_fraction_min"].value >= 0.3
 
 
-def test_world_pose_not_detected_is_an_error(data, tmp_path):
-    """A world board pose that no camera detected gives one line naming it."""
+def test_world_pose_without_images_is_an_error(data, tmp_path):
+    """A world board pose that no camera has an image of gives one line naming it, before
+    any detection (the same session's calibration takes ~20 s); a malformed world pose, at
+    load."""
     import shutil
 
     from calib.stage import Config, run
@@ -74,7 +76,8 @@ def test_world_pose_not_detected_is_an_error(data, tmp_path):
     meta = json.loads((s / "session.json").read_text())
     meta["world"]["board_pose"] = 999
     (s / "session.json").write_text(json.dumps(meta))
-    with pytest.raises(InputError, match="world board pose 999 was not detected"):
+    with pytest.raises(InputError, match=r"world.board_pose: pose 999 has no image in any camera "
+                                         r"\(no charuco/<camera>/000999"):
         run({"session": DirFolder(s)}, Config(cross_validate=False))
     meta["world"]["world_from_board"] = [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]
     (s / "session.json").write_text(json.dumps(meta))

@@ -19,15 +19,15 @@ import soundfile as sf
 
 pytestmark = pytest.mark.slow
 
-#: Small takes: 2 s at 60 FPS, 4 cameras at 1/16 scale; textures at the texture stage's
-#: smallest, 512, exported at 128.
-SYNTH = dict(frames=120, scale=0.0625, cameras=4, texture_size=256, session=False)
+#: Small takes: 1.33 s at 60 FPS (two chunks of the texture stage's 60 frames), 4 cameras
+#: at 1/16 scale; textures at the texture stage's smallest, 512, exported at 128.
+SYNTH = dict(frames=80, scale=0.0625, cameras=4, texture_size=256, session=False)
 SEEDS = {"sa": 11, "sb": 12, "sc": 13}
-EXPORT = {"min_frames": 40, "test_b": ["sc"], "texture_size": 128, "motion_size": 256,
+EXPORT = {"min_frames": 30, "test_b": ["sc"], "texture_size": 128, "motion_size": 256,
           "window": 20, "prev": 5, "shard_texture_size": 32, "shard_bytes": 2_000_000,
           "shard_payload": ["offsets", "textures"]}
 STAGES = {"texture": {"resolution": 512, "geometry_resolution": 256}, "export": EXPORT}
-N30 = 60  # 120 capture frames at 30 FPS
+N30 = 40  # 80 capture frames at 30 FPS
 
 
 def _captures() -> dict[str, Path]:
@@ -243,7 +243,7 @@ def test_rerun_is_a_cache_hit_and_a_recompute_gives_the_same_bytes(exported, tmp
 
 
 def test_a_too_short_subject_is_refused_naming_it(exported, tmp_path):
-    """min_frames above the takes' 60 frames: one line naming the subject and the rule, exit
+    """min_frames above the takes' 40 frames: one line naming the subject and the rule, exit
     code non-zero, no export artifact."""
     caps, ws0, _, _ = exported
     ws = _workspace(tmp_path / "short", caps, stages={**STAGES, "export": {**EXPORT, "min_frames": 301}},
@@ -253,7 +253,7 @@ def test_a_too_short_subject_is_refused_naming_it(exported, tmp_path):
     before = Store(str(ws0 / "store")).get_ref("dataset/dataset/export")
     code, out = _cli("export", "--workspace", str(ws))
     assert code != 0
-    assert re.search(r"subject 'sa': 60 frames at 30 FPS \(2\.00 s\).*fewer than min_frames = 301", out), out
+    assert re.search(r"subject 'sa': 40 frames at 30 FPS \(1\.33 s\).*fewer than min_frames = 301", out), out
     assert not (ws / "export").exists()
     assert before and Store(str(ws0 / "store")).get_ref("dataset/dataset/export") == before
     assert out.count("error:") == 1
