@@ -5,7 +5,8 @@ the texture stage, its frame 0 (RGB and coverage) enlarged bilinearly to 8192 an
 as the texture stage writes it (half RGBA EXR, A = coverage), cached under
 ``.cache/bench_blend``.  Each run is a fresh process doing what the blend stage does per
 frame with the tone already in the memo: decode the EXR, blend (alpha, log-domain
-Laplacian pyramid, compiled composite), encode the half RGB EXR and the 1024 preview;
+Laplacian pyramid, compiled composite), encode the half RGB EXR (the tiles beyond the
+blend's reach deflated once in the set-up; on a thread) and the 1024 preview;
 the per-frame set-up (template mask feathered at 8K, toned albedo enlarged, the blend's
 reach, the work arrays) is timed apart, as it is made once per chunk of 60 frames; two
 frames are timed, the chunk's first and one after it (the stage keeps its work arrays
@@ -63,9 +64,12 @@ def make_input() -> Path:
 
 def one_frame(path: str) -> dict:
     """Run in a fresh process: the set-up, then one frame; timings and peak RSS."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import numpy as np
 
     from bench.common import peak_rss_mib
+    from capture_pipeline.exchange import exr as exrmod
     from capture_pipeline.exchange.images import decode_exr_planes, encode_exr_planes
     from capture_pipeline.exchange.template import default_template
     from stages.blend import Config
@@ -84,24 +88,33 @@ def one_frame(path: str) -> dict:
     fm = feathered_mask(t.alpha_weight(), R, cfg.feather)
     logP = log_template(to_grid(t.albedo_linear(), R))  # the toned albedo costs the same
     blender = Blender(R, auto_levels(R), cfg.feather, fm, logP)  # with the blend's reach
+    # the tiles beyond the blend's reach, deflated once per chunk (stages/blend/run.py)
+    static = np.flatnonzero(~blender.reaches(exrmod.chunk_rects((3, R, R), EXR_TILE)))
+    reuse = exrmod.encode_chunks(blender.tpl.view(np.float16), ("R", "G", "B"), EXR_TILE, EXR_LEVEL, static)
     setup = time.perf_counter() - t0
-    out = {"setup_s": round(setup, 3)}
+    out = {"setup_s": round(setup, 3), "static_tiles": int(len(static))}
     buf = None
+    encoder = ThreadPoolExecutor(max_workers=1)
     for k in ("first", "second"):  # the chunk's first frame, and one after it (buffers reused)
         t0, c0 = time.perf_counter(), time.process_time()
-        buf, names = decode_exr_planes(data, path, out=buf)
+        # as the stage: the chunk's first frame decoded whole, later ones where the blend reads
+        buf, names = decode_exr_planes(data, path, out=buf, select=None if buf is None else blender.needed)
         t1, c1 = time.perf_counter(), time.process_time()
         planes, a = blender(buf, names)
         t2, c2 = time.perf_counter(), time.process_time()
-        exr = encode_exr_planes(planes, ("R", "G", "B"), "half", tile=EXR_TILE, level=EXR_LEVEL)
-        tx, cx = time.perf_counter(), time.process_time()
+        # as the stage: the EXR on a thread while the preview is made
+        job = encoder.submit(encode_exr_planes, planes, ("R", "G", "B"), "half", tile=EXR_TILE, level=EXR_LEVEL,
+                             reuse=reuse)
         png = _preview(planes, 1024)
+        tx = time.perf_counter()
+        exr = job.result()
         t3, c3 = time.perf_counter(), time.process_time()
         out[k] = {"decode_s": round(t1 - t0, 3), "blend_s": round(t2 - t1, 3), "encode_s": round(t3 - t2, 3),
-                  "exr_encode_s": round(tx - t2, 3), "preview_s": round(t3 - tx, 3), "frame_s": round(t3 - t0, 3),
-                  "cpu_s": {"decode": round(c1 - c0, 2), "blend": round(c2 - c1, 2), "exr_encode": round(cx - c2, 2),
-                            "preview": round(c3 - cx, 2), "frame": round(c3 - c0, 2)},
+                  "preview_s": round(tx - t2, 3), "frame_s": round(t3 - t0, 3),
+                  "cpu_s": {"decode": round(c1 - c0, 2), "blend": round(c2 - c1, 2),
+                            "encode_and_preview": round(c3 - c2, 2), "frame": round(c3 - c0, 2)},
                   "load_avg_1min": round(os.getloadavg()[0], 2)}
+    encoder.shutdown()
     out.update(exr_mib=round(len(exr) / 2 ** 20, 1), preview_kib=round(len(png) / 1024, 1),
                peak_rss_mib=round(peak_rss_mib(), 1))
     return out

@@ -162,15 +162,7 @@ def _rects(H: int, W: int, lines: int, tile: int) -> np.ndarray:
 
 # ---------------------------------------------------------------- write
 
-def encode(planes: np.ndarray, names: tuple | list, tile: int = 64, level: int = LEVEL,
-           threads: int | None = None) -> bytes:
-    """Planes ``(C, H, W)`` float16 or float32 named ``names`` -> bytes of a ZIP-compressed
-    EXR, tiled ``tile x tile`` (one level), or scanline with ``tile = 0`` (module doc).
-    The bytes depend on the planes, names, ``tile`` and ``level`` only, not on ``threads``
-    (the deflate threads: default the CPUs this process may use)."""
-    import deflate
-
-    planes = np.asarray(planes)
+def _check(planes: np.ndarray, names, tile: int, level: int) -> None:
     if planes.ndim != 3 or len(names) != planes.shape[0] or len(set(names)) != len(names):
         raise ValueError(f"exr.encode: planes {planes.shape} must be (C, H, W) with C = {len(names)} "
                          "distinct names")
@@ -182,19 +174,62 @@ def encode(planes: np.ndarray, names: tuple | list, tile: int = 64, level: int =
         raise ValueError(f"exr.encode: level must be in 1..12, got {level}")
     if tile < 0 or planes.shape[1] == 0 or planes.shape[2] == 0:
         raise ValueError(f"exr.encode: tile must be >= 0 and the planes non-empty, got {tile}, {planes.shape}")
+
+
+def chunk_rects(shape: tuple, tile: int = 64) -> np.ndarray:
+    """``(n, 4)`` int64 ``r0, r1, x0, x1`` of the chunks :func:`encode` writes for planes of
+    ``shape (C, H, W)`` (file order: ZIP's 16-line blocks, or tiles row by row)."""
+    return _rects(int(shape[1]), int(shape[2]), _LINES[ZIP], tile)
+
+
+def encode(planes: np.ndarray, names: tuple | list, tile: int = 64, level: int = LEVEL,
+           threads: int | None = None, reuse: dict | None = None) -> bytes:
+    """Planes ``(C, H, W)`` float16 or float32 named ``names`` -> bytes of a ZIP-compressed
+    EXR, tiled ``tile x tile`` (one level), or scanline with ``tile = 0`` (module doc).
+    The bytes depend on the planes, names, ``tile`` and ``level`` only, not on ``threads``
+    (the deflate threads: default the CPUs this process may use).  ``reuse``: chunk index
+    -> its bytes from :func:`encode_chunks` of planes equal to these over that chunk (same
+    names, tile and level), taken as they are instead of deflated again."""
+    planes = np.asarray(planes)
+    _check(planes, names, tile, level)
     C, H, W = planes.shape
+    rects = chunk_rects(planes.shape, tile)
+    reuse = reuse or {}
+    todo = [k for k in range(len(rects)) if k not in reuse]
+    done = encode_chunks(planes, names, tile, level, todo, threads)
+    chunks = [reuse[k] if k in reuse else done[k] for k in range(len(rects))]
+    pp = planes.dtype.itemsize // 2
+    order = sorted(range(C), key=lambda i: names[i])
+    head = _header([names[i] for i in order], 1 if pp == 1 else 2, H, W, tile)
+    table = np.cumsum([len(head) + 8 * len(chunks)] + [len(c) for c in chunks[:-1]]).astype("<u8")
+    return head + table.tobytes() + b"".join(chunks)
+
+
+def encode_chunks(planes: np.ndarray, names: tuple | list, tile: int, level: int, which,
+                  threads: int | None = None) -> dict:
+    """Chunk index -> the bytes :func:`encode` writes for that chunk (its header, size and
+    deflated data), for the chunks ``which`` (indices into :func:`chunk_rects`)."""
+    import deflate
+
+    planes = np.asarray(planes)
+    _check(planes, names, tile, level)
+    C = planes.shape[0]
     order = np.array(sorted(range(C), key=lambda i: names[i]), np.int64)
     src = np.ascontiguousarray(planes)
     pp = src.dtype.itemsize // 2  # byte pairs per sample
-    pairs = src.view(np.uint16).reshape(C, H, W * pp)
-    rects = _rects(H, W, _LINES[ZIP], tile)
-    per = max(1, len(rects) // (16 * _workers(threads)))  # chunks per task
-    largest = int(((rects[:, 1] - rects[:, 0]) * (rects[:, 3] - rects[:, 2])).max()) * C * pp * 2
+    pairs = src.view(np.uint16).reshape(C, src.shape[1], src.shape[2] * pp)
+    rects = chunk_rects(src.shape, tile)
+    which = [int(k) for k in which]
+    if not which:
+        return {}
+    per = max(1, len(which) // (16 * _workers(threads)))  # chunks per task
+    sel = rects[which]
+    largest = int(((sel[:, 1] - sel[:, 0]) * (sel[:, 3] - sel[:, 2])).max()) * C * pp * 2
 
-    def one(k0: int) -> list[bytes]:
+    def one(i0: int) -> list[tuple[int, bytes]]:
         outs = []
         scratch = np.empty(largest, np.uint8)
-        for k in range(k0, min(len(rects), k0 + per)):
+        for k in which[i0:i0 + per]:
             r0, r1, x0, x1 = (int(v) for v in rects[k])
             body = scratch[:(r1 - r0) * (x1 - x0) * C * pp * 2]
             _pack(pairs, order, r0, r1, x0 * pp, x1 * pp, body)
@@ -202,14 +237,11 @@ def encode(planes: np.ndarray, names: tuple | list, tile: int = 64, level: int =
             if len(z) >= len(body):  # stored raw: the chunk's scanline bytes as they are
                 z = np.ascontiguousarray(np.moveaxis(src[order, r0:r1, x0:x1], 1, 0)).tobytes()
             head = struct.pack("<iiii", x0 // tile, r0 // tile, 0, 0) if tile else struct.pack("<i", r0)
-            outs.append(head + struct.pack("<i", len(z)) + z)
+            outs.append((k, head + struct.pack("<i", len(z)) + z))
         return outs
 
     with ThreadPoolExecutor(max_workers=_workers(threads)) as ex:
-        chunks = [c for part in ex.map(one, range(0, len(rects), per)) for c in part]
-    head = _header([names[i] for i in order], 1 if pp == 1 else 2, H, W, tile)
-    table = np.cumsum([len(head) + 8 * len(chunks)] + [len(c) for c in chunks[:-1]]).astype("<u8")
-    return head + table.tobytes() + b"".join(chunks)
+        return dict(c for part in ex.map(one, range(0, len(which), per)) for c in part)
 
 
 # ---------------------------------------------------------------- read
@@ -261,11 +293,15 @@ def _parse_header(data: bytes, name: str) -> dict | None:
 
 
 def decode(data: bytes, name: str = "<bytes>", out: np.ndarray | None = None,
-           threads: int | None = None) -> tuple[np.ndarray, list[str]] | None:
+           threads: int | None = None, select=None) -> tuple[np.ndarray, list[str]] | None:
     """EXR bytes -> ``(planes (C, H, W), names)``: the file's channels in its (name) order,
     float16 for HALF and float32 for FLOAT, decoded into ``out`` when it is a C-contiguous
     array of that shape and dtype, else into a new one.  ``None`` for the files left to
-    the OpenEXR bindings (module doc); a damaged file raises :class:`InputError`."""
+    the OpenEXR bindings (module doc); a damaged file raises :class:`InputError`.
+
+    ``select(rects) -> (n,) bool``, given the chunks' rectangles ``(n, 4)`` int64 ``r0, r1,
+    x0, x1`` (rows and columns, half-open), names the chunks to inflate; the others' texels
+    are left as ``out`` holds them (0 in a new array); their headers are still checked."""
     import deflate
 
     h = _parse_header(data, name)
@@ -282,7 +318,10 @@ def decode(data: bytes, name: str = "<bytes>", out: np.ndarray | None = None,
         raise InputError(f"{name}: not a readable EXR file (truncated offset table)")
     offsets = np.frombuffer(data, "<u8", n, start).astype(np.int64)
     if out is None or out.shape != (C, H, W) or out.dtype != dt or not out.flags.c_contiguous:
-        out = np.empty((C, H, W), dt)
+        out = np.empty((C, H, W), dt) if select is None else np.zeros((C, H, W), dt)
+    wanted = None if select is None else np.asarray(select(rects), bool)
+    if wanted is not None and wanted.shape != (n,):
+        raise ValueError(f"exr.decode: select gave {wanted.shape}, expected ({n},) for {name}")
     pp = dt.itemsize // 2
     dst = out.view(np.uint8).reshape(C, H, W * pp * 2)
     mv = memoryview(data)
@@ -310,6 +349,9 @@ def decode(data: bytes, name: str = "<bytes>", out: np.ndarray | None = None,
                 raise InputError(f"{name}: EXR chunk {k} is damaged (its header or size)")
             r0, r1, x0, x1 = (int(v) for v in rects[j])
             raw_n = (r1 - r0) * (x1 - x0) * C * dt.itemsize
+            if wanted is not None and not wanted[j]:
+                idx.append(j)
+                continue
             body = mv[o + hl:o + hl + size]
             if zipped and size < raw_n:
                 try:

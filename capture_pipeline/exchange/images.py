@@ -127,13 +127,15 @@ def encode_exr(arr: np.ndarray, pixel_type: str = "half") -> bytes:
 
 
 def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half",
-                      threads: int | None = None, tile: int = 64, level: int | None = None) -> bytes:
+                      threads: int | None = None, tile: int = 64, level: int | None = None,
+                      reuse: dict | None = None) -> bytes:
     """Channel planes ``(C, H, W)`` float named ``names`` -> bytes of a ZIP-compressed EXR,
     tiled ``tile x tile`` (one level; ``tile=0``: scanline, 16 lines a chunk), as
     :func:`encode_exr` (planes avoid an interleaved copy; float16 planes are written as
     they are).  Chunks are deflated at libdeflate ``level`` (default
     ``exchange.exr.LEVEL``) on ``threads`` threads (default: the CPUs this process may
-    use); the bytes do not depend on the threads."""
+    use); the bytes do not depend on the threads.  ``reuse``: chunks deflated before
+    (:func:`capture_pipeline.exchange.exr.encode_chunks`), taken as they are."""
     from capture_pipeline.exchange import exr
 
     if pixel_type not in ("half", "float"):
@@ -149,7 +151,7 @@ def encode_exr_planes(planes: np.ndarray, names: tuple, pixel_type: str = "half"
     elif pixel_type == "float":
         planes = np.asarray(planes, dtype=np.float32)
     return exr.encode(planes, tuple(names), tile=tile, level=exr.LEVEL if level is None else int(level),
-                      threads=threads)
+                      threads=threads, reuse=reuse)
 
 
 def write_exr(path: PathLike | None, arr: np.ndarray, pixel_type: str = "half") -> bytes:
@@ -182,15 +184,17 @@ def _exr_bindings(data: bytes, name: str) -> tuple[np.ndarray, list[str]]:
     return np.stack(planes), names
 
 
-def decode_exr_planes(data: bytes, name: str = "<bytes>", out: np.ndarray | None = None
+def decode_exr_planes(data: bytes, name: str = "<bytes>", out: np.ndarray | None = None, select=None
                       ) -> tuple[np.ndarray, list[str]]:
     """EXR bytes -> ``(planes (C, H, W), names)``, the channels in name order (``A B G R``)
     in the file's pixel type (float16 for half), decoded into ``out`` when it is a
     C-contiguous array of that shape and dtype (a stage reuses one buffer for every
-    frame), else into a new array.  ``name`` is for errors."""
+    frame), else into a new array.  ``name`` is for errors; ``select``: the chunks to
+    decode (:func:`capture_pipeline.exchange.exr.decode`; files the bindings read are
+    decoded whole)."""
     from capture_pipeline.exchange import exr
 
-    got = exr.decode(data, name, out=out)
+    got = exr.decode(data, name, out=out, select=select)
     if got is not None:
         return got
     planes, names = _exr_bindings(data, name)

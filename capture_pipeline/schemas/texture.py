@@ -41,14 +41,16 @@ def read_texture(view, frame: int) -> np.ndarray:
     return img
 
 
-def read_texture_planes(view, frame: int, out: np.ndarray | None = None) -> tuple[np.ndarray, list[str]]:
+def read_texture_planes(view, frame: int, out: np.ndarray | None = None, select=None
+                        ) -> tuple[np.ndarray, list[str]]:
     """Frame ``frame``'s texture as its EXR's half-float planes ``(4, R, R)`` and their
     names (``A B G R``, the file's order), decoded into ``out`` when it matches (a reader
-    of many frames reuses one buffer)."""
+    of many frames reuses one buffer); ``select`` names the EXR chunks to decode
+    (:func:`capture_pipeline.exchange.exr.decode`), the rest of ``out`` left as it is."""
     from capture_pipeline.exchange.images import decode_exr_planes
 
     name = texture_member(frame)
-    planes, names = decode_exr_planes(view.bytes(name), f"texture {name}", out=out)
+    planes, names = decode_exr_planes(view.bytes(name), f"texture {name}", out=out, select=select)
     if (sorted(names) != ["A", "B", "G", "R"] or planes.dtype != np.float16
             or planes.shape[1] != planes.shape[2]):
         raise InputError(f"texture {name}: channels {names} {planes.dtype}, {planes.shape[1]} x "

@@ -7,7 +7,7 @@ the bundled ICT template when the workspace names none).  Per frame and chunk of
 (schema ``blended_texture`` v1):
 
 - ``textures/<frame:06d>.exr``: ``R x R`` linear half RGB (the texture's resolution),
-  scanline ZIP (16 lines a chunk, ``run.EXR_TILE``); every texel set: the captured
+  ZIP in tiles of 64 (``run.EXR_TILE``); every texel set: the captured
   texture where ``alpha = 1``, the template's albedo toned to the subject where
   ``alpha = 0`` beyond the blend's reach, multi-band blended between;
 - ``previews/<frame:06d>.png``: 8-bit sRGB (``preview_size``);
@@ -41,7 +41,7 @@ from capture_pipeline.thresholds import CHUNK_FRAMES
 from stages.blend.run import finalize, n_frames, run_chunk
 
 #: Part of every action key; what each value changed: docs/blend.md, "Versions".
-VERSION = "2"
+VERSION = "3"
 
 #: Template regions whose texels may estimate the subject's skin tone.
 SKIN_REGIONS = ("face", "forehead", "temple_L", "temple_R", "nose_bridge", "nose")

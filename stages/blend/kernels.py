@@ -202,25 +202,58 @@ def _template_bits(logP, supp, out):
                 out[k, i, j] = half_bits(v)
 
 
+@njit(cache=True, inline="always")
+def _taps(y, m):
+    """pyrUp's taps along one axis for output index ``y`` of a level ``m`` wide: coarse
+    indices ``(i0, i1, i2)`` and weights (``[1 6 1] / 8`` at even ``y``, ``[1 1] / 2`` at
+    odd), indices clamped to ``[0, m)``."""
+    y = np.int64(y)  # a prange index may be unsigned: max(i - 1, 0) would be a float
+    i = y >> 1
+    if y & 1:
+        return i, min(i + 1, m - 1), i, np.float32(0.5), np.float32(0.5), np.float32(0)
+    return max(i - 1, 0), i, min(i + 1, m - 1), np.float32(0.125), np.float32(0.75), np.float32(0.125)
+
+
 @njit(cache=True, parallel=True)
-def _compose(tb, ch, ft, logP, a, upacc, d0, upd1, supp, tpl, out):
+def _compose(tb, ch, ft, logP, a, acc1, d0, d1, pyramid, supp, tpl, out):
+    """The composite, ``out (3, R, R)`` half bits.  Inside the blend's reach ``supp`` and
+    where ``w = a < 1``: ``exp(logP + up(acc1) + w (d0 - up(d1))) - eps`` blended with
+    the texture, ``up`` the 2x upsampling of ``cv2.pyrUp`` (the ``[1 4 6 4 1] / 8``
+    kernel on the zero-interleaved level; edges clamped, where ``cv2.pyrUp`` reflects)
+    evaluated here for the texels that need it instead of two full-resolution arrays;
+    ``acc1 (m, m, 3)`` the collapsed pyramid at level 1, ``d1`` its ``D``; without a
+    ``pyramid`` (0 levels) both terms are 0."""
     R = tb.shape[1]
+    m = acc1.shape[0]
     eps = np.float32(LOG_EPS)
     for i in prange(R):
+        r0, r1, r2, u0, u1, u2 = _taps(i, m)
         for j in range(R):
             w = a[i, j]
             if not supp[i, j]:  # the toned template, the same bits every frame
                 for k in range(3):
                     out[k, i, j] = tpl[k, i, j]
                 continue
-            for k in range(3):
-                if w >= np.float32(1):
+            if w >= np.float32(1):
+                for k in range(3):
                     out[k, i, j] = tb[ch[k], i, j]  # the texture stage's half bits, as they are
-                else:
-                    t = ft[tb[ch[k], i, j]]
-                    b = np.exp(logP[i, j, k] + upacc[i, j, k] + w * (d0[i, j, k] - upd1[i, j, k])) - eps
-                    # w t + (1 - w) b: exactly b where w = 0 (0 t = 0), whatever t is
-                    out[k, i, j] = half_bits(max(w * t + (np.float32(1) - w) * b, np.float32(0)))
+                continue
+            q0, q1, q2, v0, v1, v2 = _taps(j, m)
+            for k in range(3):
+                up_a = np.float32(0)
+                up_d = np.float32(0)
+                if pyramid:
+                    up_a = (u0 * (v0 * acc1[r0, q0, k] + v1 * acc1[r0, q1, k] + v2 * acc1[r0, q2, k])
+                            + u1 * (v0 * acc1[r1, q0, k] + v1 * acc1[r1, q1, k] + v2 * acc1[r1, q2, k])
+                            + u2 * (v0 * acc1[r2, q0, k] + v1 * acc1[r2, q1, k] + v2 * acc1[r2, q2, k]))
+                    if w > np.float32(0):
+                        up_d = (u0 * (v0 * d1[r0, q0, k] + v1 * d1[r0, q1, k] + v2 * d1[r0, q2, k])
+                                + u1 * (v0 * d1[r1, q0, k] + v1 * d1[r1, q1, k] + v2 * d1[r1, q2, k])
+                                + u2 * (v0 * d1[r2, q0, k] + v1 * d1[r2, q1, k] + v2 * d1[r2, q2, k]))
+                t = ft[tb[ch[k], i, j]]
+                b = np.exp(logP[i, j, k] + up_a + w * (d0[i, j, k] - up_d)) - eps
+                # w t + (1 - w) b: exactly b where w = 0 (0 t = 0), whatever t is
+                out[k, i, j] = half_bits(max(w * t + (np.float32(1) - w) * b, np.float32(0)))
 
 
 def texture_planes(tex: np.ndarray) -> tuple[np.ndarray, tuple]:
@@ -250,12 +283,11 @@ class Blender:
         self.supp = np.ascontiguousarray(reach(self.fm, self.levels))
         self.tpl = np.empty((3, R, R), np.uint16)
         _template_bits(self.logP, self.supp, self.tpl)
+        self._needed_table()
         f32 = np.float32
         self.a = np.empty((R, R), f32)
         self.blur = np.empty((R, R), f32)
         self.d0 = np.empty((R, R, 3), f32)
-        self.upacc = np.zeros((R, R, 3), f32)
-        self.upd1 = np.zeros((R, R, 3), f32) if self.levels else self.upacc
         self.out = np.empty((3, R, R), np.float16)
         sizes = [R]
         for _ in range(self.levels):
@@ -266,6 +298,45 @@ class Blender:
         # per level 1..L-1: pyrUp of the level below, and the accumulated blend
         self.U = {lv: np.empty((sizes[lv], sizes[lv], 3), f32) for lv in range(1, self.levels)}
         self.ACC = {lv: np.empty((sizes[lv], sizes[lv], 3), f32) for lv in range(1, self.levels)}
+
+    def _needed_table(self) -> None:
+        """Which texels of the input a frame's result depends on: the coverage within the
+        observed blur's reach (:func:`observed_blur`: ``4 sigma`` on its grid, plus its
+        bilinear step) of the template mask ``fm > 0``, and the colour where ``fm > 0``;
+        elsewhere ``w = 0`` and ``D = 0`` whatever the texture holds.  Kept as a summed
+        table on the blur's grid (``d`` texels a cell) for :meth:`needed`."""
+        R, fm = self.R, self.fm
+        d = max(1, R // 1024)
+        self._d, self._ii = d, None
+        if R % d:
+            return  # observed_blur's grid does not tile the texture: every chunk is needed
+        S = R // d
+        cells = (fm > 0).reshape(S, d, S, d).any(axis=(1, 3)).astype(np.uint8)
+        rad = int(np.ceil(4.0 * self.feather * R / d)) + 3
+        near = cv2.dilate(cells, np.ones((2 * rad + 1, 2 * rad + 1), np.uint8)) > 0
+        self._ii = np.pad(near.astype(np.int64).cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+
+    def needed(self, rects: np.ndarray) -> np.ndarray:
+        """``(n,) bool``: which of the texture's chunks (rectangles ``(n, 4)`` ``r0, r1, x0,
+        x1``, half-open) hold texels the result depends on (``exr.decode``'s ``select``:
+        the rest may hold anything, e.g. another frame's values)."""
+        rects = np.asarray(rects, np.int64).reshape(-1, 4)
+        if self._ii is None:
+            return np.ones(len(rects), bool)
+        d, S = self._d, self._ii.shape[0] - 1
+        a0, a1 = np.clip(rects[:, 0] // d, 0, S), np.clip(-(-rects[:, 1] // d), 0, S)
+        b0, b1 = np.clip(rects[:, 2] // d, 0, S), np.clip(-(-rects[:, 3] // d), 0, S)
+        ii = self._ii
+        return (ii[a1, b1] - ii[a0, b1] - ii[a1, b0] + ii[a0, b0]) > 0
+
+    def reaches(self, rects: np.ndarray) -> np.ndarray:
+        """``(n,) bool``: which chunks of a grid (rectangles ``(n, 4)`` ``r0, r1, x0, x1``, as
+        ``exr.chunk_rects`` lists them) the blend can change; the others hold the toned
+        template's bits (:attr:`tpl`) in every frame."""
+        rects = np.asarray(rects, np.int64).reshape(-1, 4)
+        rs, cs = np.unique(rects[:, 0]), np.unique(rects[:, 2])
+        blocks = np.logical_or.reduceat(np.logical_or.reduceat(self.supp, rs, axis=0), cs, axis=1)
+        return blocks[np.searchsorted(rs, rects[:, 0]), np.searchsorted(cs, rects[:, 2])]
 
     def __call__(self, planes: np.ndarray, names) -> tuple[np.ndarray, np.ndarray]:
         """``planes (C, R, R) float16`` the texture's channels named ``names`` (R, G, B, A
@@ -295,9 +366,10 @@ class Blender:
                 cv2.pyrUp(acc, dst=out, dstsize=(n, n))
                 np.add(out, up, out=out)
                 acc = out
-            cv2.pyrUp(acc, dst=self.upacc, dstsize=(R, R))
-            cv2.pyrUp(D[1], dst=self.upd1, dstsize=(R, R))
-        _compose(tb, ch, ft, logP, self.a, self.upacc, self.d0, self.upd1, self.supp, self.tpl,
+            acc1, d1 = acc, D[1]
+        else:
+            acc1 = d1 = np.zeros((1, 1, 3), np.float32)
+        _compose(tb, ch, ft, logP, self.a, np.ascontiguousarray(acc1), self.d0, d1, L > 0, self.supp, self.tpl,
                  self.out.view(np.uint16))
         return self.out, self.a
 

@@ -26,10 +26,11 @@ if TYPE_CHECKING:
     from stages.blend import Config
 
 SCHEMA = "blended_texture"
-#: The blended EXRs' layout: scanline (16 lines a chunk); tiles of 64 (the texture
-#: stage's) pack and unpack ~2x slower at 8K (exchange/exr.py) and nothing reads them by
-#: tile.
-EXR_TILE = 0
+#: The blended EXRs' layout: tiles of 64 (the texture stage's).  The tiles beyond the
+#: blend's reach hold the same template bits in every frame and are deflated once per
+#: chunk of frames (45 % of the tiles of the ICT layout at 8K: 1.4 against 2.4 CPU-s a
+#: frame); every 16-line scanline block of that layout reaches the face.
+EXR_TILE = 64
 #: Their libdeflate level: 1 costs 0.55 CPU-s less than the default 4 on the 8K bench frame
 #: (1.85 against 2.45 CPU-s) for a file 5% larger (44.9 against 42.6 MiB).
 EXR_LEVEL = 1
@@ -144,6 +145,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     capture frame number."""
     from concurrent.futures import ThreadPoolExecutor
 
+    from capture_pipeline.exchange import exr
     from capture_pipeline.exchange.images import encode_exr_planes
     from stages.blend.qa import qa_frame
 
@@ -160,13 +162,15 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     qa = min(max(cfg.qa_frame, all_frames[0]), all_frames[-1])
     qa = min(all_frames, key=lambda f: abs(f - qa))
     R = None
-    fm = P = supp = blender = buf = None
+    fm = P = supp = blender = buf = reuse = None
     alphas, digests = [], {}
     encoder = ThreadPoolExecutor(max_workers=1)
     try:
         for f in progress.track(frames, f"blend frames {frames[0]}-{frames[-1]}"):
             t0 = time.perf_counter()
-            planes_in, names = read_texture_planes(view, f, out=buf)
+            # after the chunk's first frame only the chunks the blend reads (the QA frame whole)
+            sel = blender.needed if blender is not None and f != qa else None
+            planes_in, names = read_texture_planes(view, f, out=buf, select=sel)
             buf = planes_in
             res.timing("read", time.perf_counter() - t0)
             if R is None:
@@ -176,6 +180,9 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
                 P = log_template(to_grid(tn.toned, R))
                 blender = Blender(R, levels_for(cfg, R), cfg.feather, fm, P)
                 supp = blender.supp
+                static = np.flatnonzero(~blender.reaches(exr.chunk_rects((3, R, R), EXR_TILE)))
+                reuse = exr.encode_chunks(blender.tpl.view(np.float16), ("R", "G", "B"), EXR_TILE, EXR_LEVEL,
+                                          static)
                 res.timing("setup", time.perf_counter() - t0)
             elif planes_in.shape[1] != R:
                 raise InputError(f"texture textures/{f:06d}.exr: {planes_in.shape[1]} texels square, frame "
@@ -184,8 +191,8 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
             planes, a = blender(planes_in, names)
             res.timing("blend", time.perf_counter() - t0)
             t0 = time.perf_counter()
-            exr = encoder.submit(encode_exr_planes, planes, ("R", "G", "B"), "half", tile=EXR_TILE,
-                                 level=EXR_LEVEL)
+            exr_bytes = encoder.submit(encode_exr_planes, planes, ("R", "G", "B"), "half", tile=EXR_TILE,
+                                       level=EXR_LEVEL, reuse=reuse)
             png = _preview(planes, min(cfg.preview_size, R))
             S = min(cfg.stats_size, R)
             alphas.append(to_grid(a, S).astype(np.float16))
@@ -196,10 +203,10 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
                 planes[:, ::k, ::k][:, ~supp[::k, ::k]]).tobytes()).hexdigest()
             if f == qa:
                 qa_frame(res, rgba_of(planes_in, names), planes, a, supp, t, f, inputs.memo)
-            res.file(f"textures/{f:06d}.exr", exr.result(), media_type="image/x-exr")
+            res.file(f"textures/{f:06d}.exr", exr_bytes.result(), media_type="image/x-exr")
             res.file(f"previews/{f:06d}.png", png, media_type="image/png")
             res.timing("encode", time.perf_counter() - t0)
-            del planes, a, exr
+            del planes, a, exr_bytes
     finally:
         encoder.shutdown(wait=True)
     res.array(f"alpha/{frames[0]:06d}.npy", np.stack(alphas), units="blend alpha [0, 1]")

@@ -117,6 +117,31 @@ def test_other_files_left_to_the_bindings_and_buffer_reuse():
     assert planes is not wrong and not wrong.any()
 
 
+@pytest.mark.parametrize("tile", [64, 0, 16])
+def test_reused_chunks_give_the_same_bytes_and_selected_chunks_decode_alone(tile):
+    """encode with chunks deflated earlier by encode_chunks (from other planes equal over
+    those chunks) writes the same bytes as encoding everything; decode with ``select``
+    inflates the named chunks only and leaves the rest of the buffer as it was."""
+    a = _planes((3, 70, 131), np.float16)
+    rects = exr.chunk_rects(a.shape, tile)
+    keep = np.arange(len(rects)) % 3 == 1
+    other = np.zeros_like(a)
+    for r0, r1, x0, x1 in rects[keep]:
+        other[:, r0:r1, x0:x1] = a[:, r0:r1, x0:x1]
+    reuse = exr.encode_chunks(other, ("R", "G", "B"), tile, 4, np.flatnonzero(keep))
+    data = exr.encode(a, ("R", "G", "B"), tile=tile, level=4)
+    assert exr.encode(a, ("R", "G", "B"), tile=tile, level=4, reuse=reuse) == data
+    buf = np.full_like(a, 7.0)
+    got, names = exr.decode(data, out=buf, select=lambda r: np.array_equal(r, rects) and ~keep)
+    assert got is buf and names == ["B", "G", "R"]
+    ref, seven = a[::-1].view(np.uint16), np.float16(7.0).view(np.uint16)
+    for (r0, r1, x0, x1), k in zip(rects, keep):
+        block = got[:, r0:r1, x0:x1].view(np.uint16)  # bits: the random half holds NaNs
+        assert (block == seven).all() if k else np.array_equal(block, ref[:, r0:r1, x0:x1])
+    with pytest.raises(ValueError, match="select gave"):
+        exr.decode(data, select=lambda r: np.ones(3, bool))
+
+
 def test_damaged_files_raise_input_errors():
     """Not an EXR, a truncated file, a chunk whose zlib stream is corrupted: one line each
     naming the file."""
