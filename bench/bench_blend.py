@@ -69,7 +69,6 @@ def one_frame(path: str) -> dict:
     import numpy as np
 
     from bench.common import peak_rss_mib
-    from capture_pipeline.exchange import exr as exrmod
     from capture_pipeline.exchange.images import decode_exr_planes, encode_exr_planes
     from capture_pipeline.exchange.template import default_template
     from stages.blend import Config
@@ -89,10 +88,9 @@ def one_frame(path: str) -> dict:
     logP = log_template(to_grid(t.albedo_linear(), R))  # the toned albedo costs the same
     blender = Blender(R, auto_levels(R), cfg.feather, fm, logP)  # with the blend's reach
     # the tiles beyond the blend's reach, deflated once per chunk (stages/blend/run.py)
-    static = np.flatnonzero(~blender.reaches(exrmod.chunk_rects((3, R, R), EXR_TILE)))
-    reuse = exrmod.encode_chunks(blender.tpl.view(np.float16), ("R", "G", "B"), EXR_TILE, EXR_LEVEL, static)
+    reuse = blender.template_chunks(EXR_TILE, EXR_LEVEL)
     setup = time.perf_counter() - t0
-    out = {"setup_s": round(setup, 3), "static_tiles": int(len(static))}
+    out = {"setup_s": round(setup, 3), "static_tiles": len(reuse)}
     buf = None
     encoder = ThreadPoolExecutor(max_workers=1)
     for k in ("first", "second"):  # the chunk's first frame, and one after it (buffers reused)

@@ -338,6 +338,14 @@ class Blender:
         blocks = np.logical_or.reduceat(np.logical_or.reduceat(self.supp, rs, axis=0), cs, axis=1)
         return blocks[np.searchsorted(rs, rects[:, 0]), np.searchsorted(cs, rects[:, 2])]
 
+    def template_chunks(self, tile: int, level: int) -> dict:
+        """The output EXR's chunks beyond the blend's reach (:meth:`reaches`), deflated once
+        from :attr:`tpl` (``exr.encode``'s ``reuse``: their bytes are every frame's)."""
+        from capture_pipeline.exchange import exr
+
+        static = np.flatnonzero(~self.reaches(exr.chunk_rects((3, self.R, self.R), tile)))
+        return exr.encode_chunks(self.tpl.view(np.float16), ("R", "G", "B"), tile, level, static)
+
     def __call__(self, planes: np.ndarray, names) -> tuple[np.ndarray, np.ndarray]:
         """``planes (C, R, R) float16`` the texture's channels named ``names`` (R, G, B, A
         among them, in any order: the EXR's name order A, B, G, R as decoded)."""

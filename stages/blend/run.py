@@ -145,7 +145,6 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
     capture frame number."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from capture_pipeline.exchange import exr
     from capture_pipeline.exchange.images import encode_exr_planes
     from stages.blend.qa import qa_frame
 
@@ -180,9 +179,7 @@ def run_chunk(inputs, cfg: Config, chunk: range) -> Result:
                 P = log_template(to_grid(tn.toned, R))
                 blender = Blender(R, levels_for(cfg, R), cfg.feather, fm, P)
                 supp = blender.supp
-                static = np.flatnonzero(~blender.reaches(exr.chunk_rects((3, R, R), EXR_TILE)))
-                reuse = exr.encode_chunks(blender.tpl.view(np.float16), ("R", "G", "B"), EXR_TILE, EXR_LEVEL,
-                                          static)
+                reuse = blender.template_chunks(EXR_TILE, EXR_LEVEL)
                 res.timing("setup", time.perf_counter() - t0)
             elif planes_in.shape[1] != R:
                 raise InputError(f"texture textures/{f:06d}.exr: {planes_in.shape[1]} texels square, frame "

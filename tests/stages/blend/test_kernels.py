@@ -68,7 +68,8 @@ def test_compiled_frame_is_the_method(R, levels):
 def test_chunks_the_blend_does_not_read_can_hold_anything():
     """A 2048 texture (the observed blur on a 1024 grid) in 64-texel EXR tiles: decoding only
     the tiles :meth:`Blender.needed` names, the rest left 0 or holding another frame, gives
-    the same bits as decoding every tile; with the coverage full everywhere, so a reach too
+    the same bits as decoding every tile (and the template tiles deflated once, the same
+    file); with the coverage full everywhere, so a reach too
     short for the blur would change the alpha beside the mask."""
     from capture_pipeline.exchange import exr
 
@@ -91,3 +92,7 @@ def test_chunks_the_blend_does_not_read_can_hold_anything():
         out, a = bl(got, names)
         assert np.array_equal(out.view(np.uint16), want[0].view(np.uint16)) and np.array_equal(a, want[1])
     assert 0.1 < n_read[0].mean() < 0.9, n_read[0].mean()  # some chunks are left out
+    # the tiles beyond the blend's reach, deflated once from the template: the same file
+    reuse = bl.template_chunks(64, 1)
+    assert reuse and exr.encode(out, ("R", "G", "B"), tile=64, level=1, reuse=reuse) == exr.encode(
+        out, ("R", "G", "B"), tile=64, level=1)
